@@ -1,0 +1,1 @@
+"""ManiSkill tasks: registry, scripted experts, env adapters and the rollout loop."""

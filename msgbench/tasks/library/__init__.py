@@ -1,0 +1,1 @@
+"""One module per task; each registers its TaskSpec on import."""

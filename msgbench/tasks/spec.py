@@ -1,0 +1,82 @@
+"""Task specs: everything msgbench knows about one ManiSkill task, in one object.
+
+Adding a task is one new module in ``msgbench/tasks/library/`` that calls
+:func:`msgbench.tasks.registry.register` with a :class:`TaskSpec`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import torch
+
+    from msgbench.tasks.motion import Motion
+
+#: Reads one frame's world pose from a ManiSkill env: env -> (B, 7) wxyz, metres.
+FrameReader = Callable[[Any], "torch.Tensor"]
+#: Drives a reset env to success through a Motion, labelling skills as it goes.
+Expert = Callable[["Motion"], None]
+
+EE_FRAME = "EE"  # the EE pose at the skill's start; read by the rollout, not by a FrameReader
+
+
+@dataclasses.dataclass(frozen=True)
+class Skill:
+    """One phase of a task. frames: the stream frames, source first, then target(s)."""
+
+    name: str
+    frames: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if not self.frames:
+            raise ValueError(f"skill {self.name!r} needs at least one frame")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """A registered task.
+
+    Attributes:
+        name: msgbench's task name, e.g. "PickCube".
+        env_id: the ManiSkill env id, e.g. "PickCube-v1".
+        max_episode_steps: the step budget of demos and evaluation episodes.
+        objects: the task's objects, whose world poses are stored per demo step.
+        frames: frame name -> reader of its world pose. "EE" is implicit.
+        skills: the skills in order, each with its stream frames.
+        expert: the scripted expert.
+        expert_version: bump when the expert changes; part of the demo cache key.
+        env_kwargs: extra ``gym.make`` kwargs (``robot_uids="panda"`` is always set).
+        variation: default variation options (for example ``spawn_scale``).
+        description: one line for ``msgbench list tasks``.
+    """
+
+    name: str
+    env_id: str
+    max_episode_steps: int
+    objects: tuple[str, ...]
+    frames: Mapping[str, FrameReader]
+    skills: tuple[Skill, ...]
+    expert: Expert
+    expert_version: int = 1
+    env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    variation: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        known = set(self.frames) | {EE_FRAME}
+        for skill in self.skills:
+            unknown = [f for f in skill.frames if f not in known]
+            if unknown:
+                raise ValueError(
+                    f"task {self.name}: skill {skill.name!r} uses unknown frames {unknown}; "
+                    f"known frames: {sorted(known)}"
+                )
+        if not self.skills:
+            raise ValueError(f"task {self.name} needs at least one skill")
+
+    @property
+    def n_skills(self) -> int:
+        return len(self.skills)
