@@ -46,6 +46,62 @@ def doctor() -> None:
     console.print("[green]all checks passed[/green]")
 
 
+list_app = typer.Typer(help="List what msgbench knows about.", no_args_is_help=True)
+app.add_typer(list_app, name="list")
+
+
+@list_app.command("tasks")
+def list_tasks() -> None:
+    """The registered tasks: env id, step budget, objects and each skill's stream frames."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from msgbench.tasks.registry import all_tasks
+
+    table = Table(title="msgbench tasks")
+    for col in ("task", "env id", "max steps", "objects", "skills (stream frames, source first)"):
+        table.add_column(col, overflow="fold")
+    for spec in all_tasks().values():
+        skills = "; ".join(f"{s.name}: {', '.join(s.frames)}" for s in spec.skills)
+        table.add_row(spec.name, spec.env_id, str(spec.max_episode_steps), ", ".join(spec.objects), skills)
+    Console().print(table)
+
+
+@app.command()
+def demos(
+    task: str = typer.Argument(..., help="task name (see `msgbench list tasks`) or ManiSkill env id"),
+    n: int = typer.Option(10, "-n", "--num", min=1, help="number of successful demos to keep"),
+    seed: int = typer.Option(0, "--seed", min=0, help="first reset seed; failed seeds are skipped"),
+) -> None:
+    """Record (or reuse from the cache) N successful scripted demos of TASK.
+
+    Stored in ManiSkill's trajectory format (h5 + json) plus msgbench's per-step keys,
+    under a content key of (task, expert version, seeds, env kwargs). Prints the folder.
+    """
+    from rich.progress import Progress
+
+    from msgbench.data.demos import DemoFileError, get_demos
+    from msgbench.tasks.registry import UnknownTaskError, get_task
+
+    try:
+        spec = get_task(task)
+    except UnknownTaskError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    with Progress() as bar:
+        job = bar.add_task(f"{spec.name} demos", total=n)
+        try:
+            ds = get_demos(spec, n, seed, progress=lambda done, total: bar.update(job, completed=done))
+        except DemoFileError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        bar.update(job, completed=n)
+    meta = ds.meta
+    typer.echo(f"{len(ds)} demos of {spec.name} (seeds {meta['seeds']}; expert success "
+               f"{meta['success_rate']:.0%} of {len(meta['tried'])} tried)")
+    typer.echo(str(ds.path))
+
+
 @app.command()
 def version() -> None:
     """Print the msgbench version."""

@@ -1,3 +1,20 @@
 import os
 
+import pytest
+
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+
+@pytest.fixture(scope="session")
+def demo_cache(tmp_path_factory):
+    """A cache root of this test session: demos recorded once and shared by tests."""
+    return tmp_path_factory.mktemp("msgbench_cache")
+
+
+@pytest.fixture(scope="session")
+def pick_demos(demo_cache):
+    """Three real PickCube expert demos (seeds 0, 1, 2), recorded in ManiSkill."""
+    from msgbench.data.demos import get_demos
+    from msgbench.tasks.registry import get_task
+
+    return get_demos(get_task("PickCube"), 3, 0, root=demo_cache)

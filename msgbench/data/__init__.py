@@ -1,0 +1,1 @@
+"""Demos, skill segmentation, progress labels and local-frame datasets."""

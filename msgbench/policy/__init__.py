@@ -1,0 +1,1 @@
+"""Stream policies: flow-matching models, priors, training, save/load, baselines."""

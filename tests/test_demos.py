@@ -1,0 +1,130 @@
+"""Demo storage: ManiSkill's format, replay, cache keys and corruption detection."""
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from msgbench.data.dataset import stream_samples
+from msgbench.data.demos import DemoFileError, get_demos, load_demo_set
+from msgbench.data.skills import segment_by_gripper, spans
+from msgbench.policy.replay import DemoReplayPolicy
+from msgbench.tasks.env import make_env
+from msgbench.tasks.registry import get_task
+from msgbench.tasks.rollout import RolloutConfig, run_episode
+import msgbench.geometry as g
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+
+
+def test_files_are_maniskill_trajectories(pick_demos):
+    meta = json.loads((pick_demos.path / "trajectories.json").read_text())
+    assert meta["env_info"]["env_id"] == "PickCube-v1"
+    assert [e["episode_seed"] for e in meta["episodes"]] == [0, 1, 2]
+    assert all(e["success"] for e in meta["episodes"])
+    with h5py.File(pick_demos.path / "trajectories.h5") as f:
+        for i, d in enumerate(pick_demos.demos):
+            assert f[f"traj_{i}/actions"].shape == (d.n_steps, 7)
+            assert "env_states" in f[f"traj_{i}"]
+    d = pick_demos.demos[0]
+    assert d.ee_pose.shape == (d.n_steps + 1, 7) and d.target_pose.shape == (d.n_steps, 7)
+    assert set(d.objects) == {"cube", "goal_site"} and set(d.frames) == {"cube", "goal"}
+
+
+def test_replaying_actions_from_the_seed_reproduces_success(pick_demos):
+    spec = get_task("PickCube")
+    env = make_env(spec)
+    try:
+        for d in pick_demos.demos:
+            env.reset(seed=d.seed)
+            success = False
+            for a in d.actions:
+                *_, info = env.step(torch.as_tensor(a)[None])
+                success = bool(info["success"].item())
+            assert success
+    finally:
+        env.close()
+
+
+def test_same_key_reuses_identical_demos(pick_demos, demo_cache):
+    again = get_demos(get_task("PickCube"), 3, 0, root=demo_cache)
+    assert again.path == pick_demos.path
+    for a, b in zip(again.demos, pick_demos.demos):
+        assert np.array_equal(a.actions, b.actions)
+
+
+def test_recording_is_deterministic(pick_demos, tmp_path):
+    fresh = get_demos(get_task("PickCube"), 1, 0, root=tmp_path)
+    assert np.array_equal(fresh.demos[0].actions, pick_demos.demos[0].actions)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "no_manifest", "bad_json"])
+def test_corrupt_demo_set_gives_a_clear_error(pick_demos, tmp_path, damage):
+    copy = tmp_path / "set"
+    shutil.copytree(pick_demos.path, copy)
+    if damage == "truncate":
+        h5 = copy / "trajectories.h5"
+        h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
+        match = "trajectories.h5: truncated or corrupt"
+    elif damage == "no_manifest":
+        (copy / "manifest.json").unlink()
+        match = "manifest.json: missing"
+    else:
+        (copy / "manifest.json").write_text("{not json")
+        match = "manifest.json: not valid JSON"
+    with pytest.raises(DemoFileError, match=match):
+        load_demo_set(copy)
+
+
+def test_expert_skill_labels_and_gripper_fallback_agree_on_a_known_demo(pick_demos):
+    # PickCube's expert ends skill 0 after the close command has settled for 8 steps;
+    # the gripper fallback starts skill 1 at the close command itself.
+    for d in pick_demos.demos:
+        (s0, e0), (s1, e1) = spans(d.skill)
+        assert s0 == 0 and e1 == d.n_steps and e0 == s1
+        assert np.all(d.gripper[:e0 - 8] == 1.0) and np.all(d.gripper[e0 - 8:] == -1.0)
+        fallback = segment_by_gripper(d.gripper)
+        assert spans(fallback)[0] == (0, e0 - 8)
+
+
+def test_local_dataset_inverts_to_world(pick_demos):
+    samples = stream_samples(pick_demos.demos, skill=1, frame="cube", horizon=16)
+    d0 = pick_demos.demos[0]
+    start = spans(d0.skill)[1][0]
+    assert torch.allclose(samples.frame[0], torch.as_tensor(d0.frames["cube"][start]))
+    world = g.to_world(samples.chunk, samples.frame[:, None])
+    first = world[samples.demo == 0][0]
+    assert torch.allclose(first[:, :3], torch.as_tensor(d0.target_pose[start:start + 16, :3]), atol=1e-9)
+    assert samples.progress.max() == 1.0 and samples.progress.min() > 0
+    every = stream_samples(pick_demos.demos, skill=1, frame="cube", rule="every_chunk")
+    assert not torch.allclose(every.frame, samples.frame)  # the grasped cube moves
+
+
+def test_rollout_with_replay_policy_succeeds(pick_demos):
+    spec = get_task("PickCube")
+    env = make_env(spec)
+    try:
+        for d in pick_demos.demos:
+            ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed, RolloutConfig())
+            assert ep.success, f"seed {d.seed}"
+            assert ep.trajectory.shape == (ep.steps + 1, 7)
+            assert ep.skill.max() == 1 and ep.skill_timeouts == []
+            assert ep.calls[0] == 0 and ep.calls[1] == 8
+    finally:
+        env.close()
+
+
+def test_skill_timeout_fires_and_is_recorded(pick_demos):
+    spec = get_task("PickCube")
+    env = make_env(spec)
+    try:
+        d = pick_demos.demos[0]
+        ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed,
+                         RolloutConfig(skill_timeouts=[8, 100], switch_threshold=2.0, max_steps=40))
+        assert ep.skill_timeouts[0] == 0
+        assert int(ep.skill[8]) == 1  # moved on after 8 steps
+    finally:
+        env.close()

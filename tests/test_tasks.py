@@ -1,0 +1,62 @@
+"""Every registered task makes, resets and steps, and its expert solves fixed seeds."""
+
+import pytest
+import torch
+
+from msgbench.tasks.env import make_env, read_frames, read_objects
+from msgbench.tasks.motion import Motion
+from msgbench.tasks.registry import UnknownTaskError, all_tasks, get_task
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+TASKS = list(all_tasks())
+EXPECTED = {"PushCube", "PullCube", "PickCube", "LiftPegUpright", "StackCube",
+            "PegInsertionSide", "PlugCharger", "PlaceSphere"}
+EXPERT_SEEDS = (0, 17, 33)
+
+
+def test_the_eight_maniskill_tasks_are_registered():
+    assert EXPECTED <= set(TASKS)
+
+
+def test_unknown_task_lists_the_known_ones():
+    with pytest.raises(UnknownTaskError, match="known tasks: .*PickCube"):
+        get_task("NoSuchTask")
+    assert get_task("PickCube-v1").name == "PickCube"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
+    spec = get_task(name)
+    env = make_env(spec)
+    try:
+        env.reset(seed=3)
+        first = read_objects(spec, env)
+        frames = read_frames(spec, env)
+        assert set(frames) >= {f for s in spec.skills for f in s.frames}
+        env.step(torch.as_tensor(env.action_space.sample()))
+        env.reset(seed=3)
+        again = read_objects(spec, env)
+        env.reset(seed=4)
+        other = read_objects(spec, env)
+    finally:
+        env.close()
+    for obj in spec.objects:
+        assert torch.allclose(first[obj], again[obj], atol=1e-6), obj
+    moved = max(float((first[o] - other[o]).abs().max()) for o in spec.objects)
+    assert moved > 1e-3  # a different seed places something elsewhere
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_expert_solves_fixed_seeds_and_labels_every_skill(name):
+    spec = get_task(name)
+    env = make_env(spec)
+    try:
+        for seed in EXPERT_SEEDS:
+            env.reset(seed=seed)
+            assert not bool(env.unwrapped.evaluate()["success"].any()), "success already at reset"
+            m = Motion(env, max_steps=spec.max_episode_steps)
+            spec.expert(m)
+            assert m.success, f"{name} expert failed seed {seed}"
+            assert sorted(set(m.skill_ids)) == list(range(spec.n_skills))
+    finally:
+        env.close()
