@@ -1,0 +1,51 @@
+"""PlaceSphere-v1: grasp the sphere, drop it into the small bin."""
+
+from __future__ import annotations
+
+import torch
+
+import msgbench.geometry as g
+from msgbench.tasks.env import actor
+from msgbench.tasks.experts import grasp_pose
+from msgbench.tasks.motion import GRIPPER_CLOSED, GRIPPER_OPEN, Motion
+from msgbench.tasks.registry import register
+from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+
+RADIUS = 0.02  # sphere radius; the bin's inner half-width is the same, so it centres itself
+RELEASE_Z = 0.05  # sphere-centre height over the bin origin at release: fingers clear the walls
+
+
+def expert(m: Motion) -> None:
+    u = m.unwrapped
+    grasp = grasp_pose(m, u.obj)
+    m.move_to(g.compose(grasp, _offset(z=-0.05)))
+    m.move_to(grasp, lin_speed=0.006, settle=2)
+    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.next_skill()
+    m.move_by((0.0, 0.0, 0.05))  # lift clear of the bin walls (top at z = 0.015)
+    for settle in (3, 2):  # carry, then re-aim on the settled sphere position
+        over = m.pose("bin")[:, :3] + torch.tensor([0.0, 0.0, RELEASE_Z], dtype=torch.float64)
+        target = m.target.clone()
+        target[:, :3] += over - m.pose("obj")[:, :3]
+        m.move_to(target, settle=settle)
+    m.set_gripper(GRIPPER_OPEN, steps=15)  # drop, then wait for the sphere to come to rest
+
+
+def _offset(z: float) -> torch.Tensor:
+    out = g.identity_pose(1, dtype=torch.float64)
+    out[:, 2] = z
+    return out
+
+
+SPEC = register(
+    TaskSpec(
+        name="PlaceSphere",
+        env_id="PlaceSphere-v1",
+        max_episode_steps=120,
+        objects=("obj", "bin"),
+        frames={"sphere": actor("obj"), "bin": actor("bin")},
+        skills=(Skill("grasp", (EE_FRAME, "sphere")), Skill("place", ("sphere", "bin"))),
+        expert=expert,
+        description="pick the sphere and place it in the bin",
+    )
+)

@@ -1,0 +1,44 @@
+"""PullCube-v1: pull the cube along -x (towards the robot) into the goal region."""
+
+from __future__ import annotations
+
+from msgbench.tasks.env import actor
+from msgbench.tasks.motion import GRIPPER_CLOSED, Motion
+from msgbench.tasks.registry import register
+from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+
+HALF = 0.02  # cube half size
+BEYOND = 0.05  # TCP start of the pull, past the cube centre along +x
+PULL_Z = 0.02  # TCP height while pulling: the cube's centre height
+
+
+def expert(m: Motion) -> None:
+    cube, goal = m.pose("obj"), m.pose("goal_region")
+    m.gripper = GRIPPER_CLOSED  # closed fingers make a flat hook; they close on the way
+    # Reach: over the far side of the cube, then straight down behind it.
+    start = m.target.clone()
+    start[:, 0] = cube[:, 0] + BEYOND
+    start[:, 1] = cube[:, 1]
+    start[:, 2] = PULL_Z + 0.04
+    m.move_to(start)
+    start[:, 2] = PULL_Z
+    m.move_to(start, settle=1)
+    m.next_skill()
+    # Pull: the goal region lies on -x from the cube; stop with the cube near its centre.
+    end = start.clone()
+    end[:, 0] = goal[:, 0] + HALF + 0.01
+    m.move_to(end, lin_speed=0.01, settle=2)
+
+
+SPEC = register(
+    TaskSpec(
+        name="PullCube",
+        env_id="PullCube-v1",
+        max_episode_steps=75,
+        objects=("obj", "goal_region"),
+        frames={"cube": actor("obj"), "goal": actor("goal_region")},
+        skills=(Skill("reach", (EE_FRAME, "cube")), Skill("pull", ("cube", "goal"))),
+        expert=expert,
+        description="pull the cube back into the goal region on the table",
+    )
+)

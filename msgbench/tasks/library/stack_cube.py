@@ -1,0 +1,56 @@
+"""StackCube-v1: grasp cube A from the top, set it on cube B, let go."""
+
+from __future__ import annotations
+
+import torch
+
+import msgbench.geometry as g
+from msgbench.tasks.env import actor
+from msgbench.tasks.experts import grasp_pose
+from msgbench.tasks.motion import GRIPPER_CLOSED, GRIPPER_OPEN, Motion
+from msgbench.tasks.registry import register
+from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+
+SIDE = 0.04  # cube side length
+
+
+def expert(m: Motion) -> None:
+    u = m.unwrapped
+    grasp = grasp_pose(m, u.cubeA)  # fingers close across the cube's faces, yaw-aligned
+    m.move_to(g.compose(grasp, _offset(z=-0.05)))
+    m.move_to(grasp, lin_speed=0.006, settle=2)
+    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.next_skill()
+    # Lift clear of cube B's top (z = 0.04), then carry over it.
+    m.move_by((0.0, 0.0, 0.06))
+    # Where cube A must go, applied to the TCP as an offset (the grasp may sit off-centre).
+    above = m.pose("cubeB")[:, :3] + torch.tensor([0.0, 0.0, SIDE + 0.03], dtype=torch.float64)
+    target = m.target.clone()
+    target[:, :3] += above - m.pose("cubeA")[:, :3]
+    m.move_to(target, settle=3)
+    # Re-aim with the settled measurement, then lower to just above contact and let go.
+    on = m.pose("cubeB")[:, :3] + torch.tensor([0.0, 0.0, SIDE + 0.003], dtype=torch.float64)
+    target = m.target.clone()
+    target[:, :3] += on - m.pose("cubeA")[:, :3]
+    m.move_to(target, lin_speed=0.006, settle=2)
+    m.set_gripper(GRIPPER_OPEN, steps=6)
+
+
+def _offset(z: float) -> torch.Tensor:
+    out = g.identity_pose(1, dtype=torch.float64)
+    out[:, 2] = z
+    return out
+
+
+SPEC = register(
+    TaskSpec(
+        name="StackCube",
+        env_id="StackCube-v1",
+        max_episode_steps=150,
+        objects=("cubeA", "cubeB"),
+        frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB")},
+        skills=(Skill("grasp", (EE_FRAME, "cubeA")), Skill("stack", ("cubeA", "cubeB"))),
+        expert=expert,
+        description="pick cube A and stack it on cube B",
+    )
+)
