@@ -4,6 +4,9 @@ The frame pose of each sample is read the way the rollout reads it (DESIGN.md):
 ``skill_start`` holds every frame at its pose at the skill's first step (the EE
 frame is the EE pose there); ``every_chunk`` re-reads object frames at the sample's
 own step, as the rollout does at every chunk.
+
+Frame names: a task frame ("cube"), "EE", "world" (the identity: the global-frame
+baseline) or "acpl:<frame>" (ACPL's oriented frame at that object).
 """
 
 from __future__ import annotations
@@ -19,6 +22,30 @@ from msgbench.data.skills import progress, spans
 from msgbench.tasks.spec import EE_FRAME
 
 FRAME_RULES = ("skill_start", "every_chunk")
+WORLD_FRAME = "world"
+ACPL_PREFIX = "acpl:"
+
+
+def base_frames(name: str) -> list[str]:
+    """The held frames a (possibly derived) frame is computed from."""
+    if name == WORLD_FRAME:
+        return []
+    if name.startswith(ACPL_PREFIX):
+        return [name[len(ACPL_PREFIX):], EE_FRAME]
+    return [name]
+
+
+def resolve_frame(name: str, held: dict[str, torch.Tensor]) -> torch.Tensor:
+    """World pose (B, 7) of frame ``name`` from the held frame poses (name -> (B, 7))."""
+    if name == WORLD_FRAME:
+        ref = next(iter(held.values()))
+        return g.identity_pose(ref.shape[0], dtype=ref.dtype)
+    if name.startswith(ACPL_PREFIX):
+        obj = name[len(ACPL_PREFIX):]
+        return g.acpl_frame(held[obj], held[EE_FRAME][..., :3])
+    if name not in held:
+        raise KeyError(f"frame {name!r} is not held; held frames: {sorted(held)}")
+    return held[name]
 
 
 @dataclasses.dataclass
@@ -32,6 +59,7 @@ class StreamSamples:
         progress: (M, T_p) skill progress of those actions.
         gripper_now: (M,) the last commanded gripper before the sample (1 at an episode's start).
         frame: (M, 7) world pose of the frame used for the sample.
+        context: (M, C, 7) poses of the context frames, in the frame (C may be 0).
         demo: (M,) demo index; step: (M,) action index within the demo.
     """
 
@@ -41,6 +69,7 @@ class StreamSamples:
     progress: torch.Tensor
     gripper_now: torch.Tensor
     frame: torch.Tensor
+    context: torch.Tensor
     demo: torch.Tensor
     step: torch.Tensor
 
@@ -48,24 +77,31 @@ class StreamSamples:
         return len(self.obs)
 
 
-def frame_pose_at(demo: Demo, frame: str, step: int, skill_start: int, rule: str) -> np.ndarray:
-    """(7,) world pose of ``frame`` as the rollout reads it for a chunk starting at ``step``."""
+def held_frames(demo: Demo, names: list[str], step: int, skill_start: int, rule: str) -> dict[str, np.ndarray]:
+    """World poses (7,) of task frames as the rollout holds them for a chunk starting at ``step``."""
     if rule not in FRAME_RULES:
         raise ValueError(f"unknown frame rule {rule!r}; allowed: {', '.join(FRAME_RULES)}")
-    if frame == EE_FRAME:
-        return demo.ee_pose[skill_start]
-    if frame not in demo.frames:
-        raise KeyError(f"frame {frame!r} not in the demo; it has {sorted(demo.frames)}")
-    return demo.frames[frame][skill_start if rule == "skill_start" else step]
+    out = {}
+    for name in names:
+        if name == EE_FRAME:
+            out[name] = demo.ee_pose[skill_start]
+        elif name in demo.frames:
+            out[name] = demo.frames[name][skill_start if rule == "skill_start" else step]
+        else:
+            raise KeyError(f"frame {name!r} not in the demo; it has {sorted(demo.frames)} and EE")
+    return out
 
 
 def stream_samples(demos: list[Demo], skill: int, frame: str, horizon: int = 16,
-                   rule: str = "skill_start") -> StreamSamples:
+                   rule: str = "skill_start", context: tuple[str, ...] = ()) -> StreamSamples:
     """Every action of skill ``skill`` in every demo, as a sample in ``frame``.
 
     Chunks that run past the skill's end are padded with its last action (progress 1).
+    ``context`` names frames whose poses (in ``frame``) join the condition.
     """
-    rows: dict[str, list] = {k: [] for k in ("obs", "chunk", "grip", "prog", "now", "frame", "demo", "step")}
+    needed = sorted({*base_frames(frame), *(b for c in context for b in base_frames(c))})
+    rows: dict[str, list] = {k: [] for k in ("obs", "chunk", "grip", "prog", "now", "demo", "step")}
+    held_rows: list[dict[str, np.ndarray]] = []
     for d_idx, demo in enumerate(demos):
         prog = progress(demo.skill)
         for start, end in spans(demo.skill):
@@ -78,16 +114,23 @@ def stream_samples(demos: list[Demo], skill: int, frame: str, horizon: int = 16,
                 rows["grip"].append(demo.gripper[idx])
                 rows["prog"].append(prog[idx])
                 rows["now"].append(demo.gripper[t - 1] if t > 0 else 1.0)
-                rows["frame"].append(frame_pose_at(demo, frame, t, start, rule))
                 rows["demo"].append(d_idx)
                 rows["step"].append(t)
+                held_rows.append(held_frames(demo, needed, t, start, rule))
     if not rows["obs"]:
         raise ValueError(f"no demo has skill {skill}")
-    as_t = lambda k, dt=torch.float64: torch.as_tensor(np.asarray(rows[k]), dtype=dt)  # noqa: E731
-    frame_pose = as_t("frame")
+    as_t = lambda a, dt=torch.float64: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
+    held = {n: as_t([h[n] for h in held_rows]) for n in needed}
+    if not held:
+        held = {EE_FRAME: as_t([d.ee_pose[0] for d in demos])[:1].expand(len(rows["obs"]), 7)}
+    frame_pose = resolve_frame(frame, held)
+    ctx = [g.to_local(resolve_frame(c, held), frame_pose) for c in context]
+    M = len(rows["obs"])
     return StreamSamples(
-        obs=g.to_local(as_t("obs"), frame_pose),
-        chunk=g.to_local(as_t("chunk"), frame_pose.unsqueeze(1)),
-        gripper=as_t("grip"), progress=as_t("prog"), gripper_now=as_t("now"),
-        frame=frame_pose, demo=as_t("demo", torch.int64), step=as_t("step", torch.int64),
+        obs=g.to_local(as_t(rows["obs"]), frame_pose),
+        chunk=g.to_local(as_t(rows["chunk"]), frame_pose.unsqueeze(1)),
+        gripper=as_t(rows["grip"]), progress=as_t(rows["prog"]), gripper_now=as_t(rows["now"]),
+        frame=frame_pose,
+        context=torch.stack(ctx, 1) if ctx else torch.zeros(M, 0, 7, dtype=torch.float64),
+        demo=as_t(rows["demo"], torch.int64), step=as_t(rows["step"], torch.int64),
     )

@@ -1,0 +1,56 @@
+"""A policy made of one stream per skill: the single-frame baselines behind the rollout interface."""
+
+from __future__ import annotations
+
+import torch
+
+import msgbench.geometry as g
+from msgbench.data.dataset import resolve_frame
+from msgbench.policy.api import Chunk
+from msgbench.policy.stream import StreamModel
+
+
+def stream_inputs(model: StreamModel, ee_pose: torch.Tensor, held: dict[str, torch.Tensor]):
+    """The frame pose (B, 7), EE pose in it (B, 7) and context poses in it (B, C, 7) for a stream."""
+    frame = resolve_frame(model.frame, held).to(ee_pose.dtype)
+    ctx = [g.to_local(resolve_frame(c, held).to(ee_pose.dtype), frame) for c in model.cfg.context]
+    context = torch.stack(ctx, 1) if ctx else None
+    return frame, g.to_local(ee_pose, frame), context
+
+
+class SingleStreamPolicy:
+    """Samples the current skill's stream and maps its chunk to world.
+
+    Args:
+        streams: one trained stream per skill, in skill order.
+        steps: Euler steps per sample.
+        seed: seeds the prior noise at every reset, so episodes are reproducible.
+    """
+
+    def __init__(self, streams: list[StreamModel], *, steps: int = 10, seed: int = 0):
+        if not streams:
+            raise ValueError("a SingleStreamPolicy needs one stream per skill")
+        self.streams, self.steps, self.seed = streams, steps, seed
+        self.generator = torch.Generator()
+        self.reset()
+
+    def reset(self) -> None:
+        self.generator.manual_seed(self.seed)
+
+    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
+        B, T = ee_pose.shape[0], self.streams[0].cfg.horizon
+        poses = ee_pose.new_zeros(B, T, 7)
+        grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
+        for k in torch.unique(skill).tolist():
+            rows = (skill == k).nonzero().flatten()
+            model = self.streams[min(k, len(self.streams) - 1)]
+            held = {n: p[rows] for n, p in frames.items()}
+            frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
+            z1, heads = model.sample(ee_local, gripper[rows], steps=self.steps, context=context,
+                                     generator=self.generator)
+            local, gr = model.to_local_poses(z1)
+            poses[rows] = g.to_world(local, frame[:, None])
+            grip[rows] = gr.clamp(-1, 1)
+            prog[rows] = heads.progress
+        return Chunk(poses=poses, gripper=grip, progress=prog,
+                     diagnostics={"stream_samples": poses[:, None].clone()})

@@ -1,0 +1,178 @@
+"""One stream: a conditional flow model of EE action chunks in one frame of one skill.
+
+Configuration (what to build) lives in :class:`StreamConfig`; :class:`StreamModel`
+holds the network, the normaliser, the prior and the demo-derived statistics, and
+turns between model units and local poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+import msgbench.geometry as g
+from msgbench.policy.flow import integrate, join, split
+from msgbench.policy.network import NetConfig, build_network
+from msgbench.policy.priors import MixtureData, PriorConfig, sample_prior
+from msgbench.policy.units import Normalizer
+from msgbench.policy.variance import VarianceTable
+
+FEATURE_DIM = 10  # position(3) + rotation 6D(6) + gripper(1)
+POSE_FEATURE_DIM = 9
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamConfig:
+    """What a stream is. Changing any field changes the trained model (and its cache key).
+
+    Attributes:
+        horizon: T_p, predicted chunk length.
+        net: the velocity network.
+        prior: the flow prior, with world-unit scales.
+        logvar_dims: 6 (per dimension) or 2 (position, rotation).
+        condition: condition on the current EE pose in the frame (off: the paper's
+            "w/o conditioning" ablation).
+        context: frames whose poses join the condition (the global-frame baseline).
+        var_bins, var_smooth: the logvar supervision's progress bins and smoothing width.
+        frame_rule: how frame poses are read (skill_start | every_chunk).
+    """
+
+    horizon: int = 16
+    net: NetConfig = NetConfig()
+    prior: PriorConfig = PriorConfig()
+    logvar_dims: int = 6
+    condition: bool = True
+    context: tuple[str, ...] = ()
+    var_bins: int = 10
+    var_smooth: float = 1.0
+    frame_rule: str = "skill_start"
+
+    def __post_init__(self) -> None:
+        if self.logvar_dims not in (2, 6):
+            raise ValueError(f"logvar_dims must be 6 or 2, got {self.logvar_dims}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StreamConfig:
+        d = dict(d)
+        d["net"] = NetConfig(**{**d["net"], "down_dims": tuple(d["net"]["down_dims"])})
+        d["prior"] = PriorConfig(**d["prior"])
+        d["context"] = tuple(d["context"])
+        return cls(**d)
+
+
+def rot6d(quat: torch.Tensor) -> torch.Tensor:
+    """(..., 4) wxyz -> (..., 6): the first two rotation-matrix columns (continuous, sign-free)."""
+    m = g.quat_to_matrix(quat)
+    return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
+
+
+@dataclasses.dataclass
+class StreamOutput:
+    """velocity: (B, T, 7) model units; progress: (B, T); logvar: (B, T, L) model units."""
+
+    velocity: torch.Tensor
+    progress: torch.Tensor
+    logvar: torch.Tensor
+
+
+class StreamModel(nn.Module):
+    """A trained (or training) stream.
+
+    Attributes:
+        cfg: its StreamConfig. frame: frame name. skill: skill index. task: task name.
+        norm: position normaliser of the frame dataset.
+        variance: the demo-derived logvar table (world units), for supervision and reports.
+        mixture: demo frame poses for the mixture prior (None otherwise).
+    """
+
+    def __init__(self, cfg: StreamConfig, *, frame: str, skill: int, task: str, norm: Normalizer,
+                 variance: VarianceTable, mixture: MixtureData | None = None):
+        super().__init__()
+        self.cfg, self.frame, self.skill, self.task = cfg, frame, skill, task
+        self.norm, self.variance, self.mixture = norm, variance, mixture
+        cond_dim = (FEATURE_DIM if cfg.condition else 0) + POSE_FEATURE_DIM * len(cfg.context)
+        self.c_out = 7 + 1 + cfg.logvar_dims
+        self.net = build_network(cfg.net, FEATURE_DIM, self.c_out, cond_dim, cfg.horizon)
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}/skill{self.skill}/{self.frame}"
+
+    # ------------------------------------------------------------ features
+    def state_features(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, T, 8) model-unit state -> (B, T, 10) network input."""
+        pos, quat, grip = split(z)
+        return torch.cat([pos, rot6d(quat), grip], dim=-1)
+
+    def condition(self, ee_local: torch.Tensor, grip_now: torch.Tensor,
+                  context: torch.Tensor | None = None) -> torch.Tensor:
+        """Condition vector (B, D) from the EE pose in the frame (B, 7) metres, the gripper (B,),
+        and context frame poses in the frame (B, C, 7)."""
+        parts = []
+        if self.cfg.condition:
+            pos = self.norm.to_model("position", ee_local[:, :3])
+            parts.append(torch.cat([pos, rot6d(ee_local[:, 3:]), grip_now[:, None].to(pos.dtype)], -1))
+        if self.cfg.context:
+            if context is None or context.shape[1] != len(self.cfg.context):
+                raise ValueError(f"stream {self.name} needs context poses for {self.cfg.context}")
+            pos = self.norm.to_model("position", context[..., :3])
+            parts.append(torch.cat([pos, rot6d(context[..., 3:])], -1).flatten(1))
+        if not parts:
+            return ee_local.new_zeros(ee_local.shape[0], 0)
+        return torch.cat(parts, -1)
+
+    # ------------------------------------------------------------ model
+    def forward(self, z: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> StreamOutput:
+        """z: (B, T, 8) model units; t: (B,) or scalar flow time; cond: (B, D)."""
+        B = z.shape[0]
+        t = torch.as_tensor(t, dtype=torch.float32).expand(B) if torch.as_tensor(t).ndim == 0 else t
+        dt = next(self.net.parameters()).dtype
+        out = self.net(self.state_features(z).to(dt), t.to(dt), cond.to(dt)).to(z.dtype)
+        # The net predicts the angular velocity in the stream's frame; rotating it into the
+        # body frame of z here spares the net from learning that rotation itself.
+        omega = g.quat_rotate(g.quat_conj(z[..., 3:7]), out[..., 3:6])
+        velocity = torch.cat([out[..., :3], omega, out[..., 6:7]], dim=-1)
+        return StreamOutput(velocity=velocity, progress=torch.sigmoid(out[..., 7]), logvar=out[..., 8:])
+
+    def prior_sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor,
+                     generator: torch.Generator | None = None) -> torch.Tensor:
+        """z0 (B, T, 8) in model units from this stream's own prior."""
+        return sample_prior(self.cfg.prior, self.norm, ee_local, grip_now, self.cfg.horizon,
+                            generator=generator, mixture=self.mixture)
+
+    @torch.no_grad()
+    def sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor, *, steps: int,
+               context: torch.Tensor | None = None, z0: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> tuple[torch.Tensor, StreamOutput]:
+        """Integrate the flow from z0 (its own prior by default).
+
+        Returns:
+            z1 (B, T, 8) in model units, and the heads evaluated at (z1, t=1).
+        """
+        cond = self.condition(ee_local, grip_now, context)
+        if z0 is None:
+            z0 = self.prior_sample(ee_local, grip_now, generator)
+        z1 = integrate(lambda z, t: self(z, t, cond).velocity, z0, steps=steps)
+        return z1, self(z1, torch.ones(()), cond)
+
+    # ------------------------------------------------------------ units
+    def to_local_poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Model-unit state (B, T, 8) -> local poses (B, T, 7) metres and gripper (B, T)."""
+        pos, quat, grip = split(z)
+        return torch.cat([self.norm.to_world("position", pos), quat], -1), grip[..., 0]
+
+    def from_local_poses(self, poses: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
+        """Local poses (B, T, 7) metres and gripper (B, T) -> model-unit state (B, T, 8)."""
+        return join(self.norm.to_model("position", poses[..., :3]), poses[..., 3:], gripper[..., None])
+
+    def logvar_world_units(self, logvar: torch.Tensor) -> torch.Tensor:
+        """Logvar head (…, L) model units -> world units, still in the stream's frame."""
+        return self.norm.to_world("logvar", logvar, linear=slice(0, 3 if self.cfg.logvar_dims == 6 else 1))
