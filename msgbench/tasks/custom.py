@@ -1,1 +1,0 @@
-"""msgbench's own ManiSkill envs (built in code, no downloaded assets) register here."""
