@@ -27,7 +27,7 @@ def save_stream(model: StreamModel, path: Path, extra: dict | None = None) -> Pa
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {f"net.{k}": v.detach().contiguous() for k, v in model.net.state_dict().items()}
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     tensors["variance.logvar"] = model.variance.logvar.contiguous()
     if model.mixture is not None:
         tensors["mixture.frames"] = model.mixture.frames.contiguous()
@@ -88,9 +88,9 @@ def load_stream(path: Path) -> StreamModel:
     norm = Normalizer(tuple(meta["normalization"]["shift"]), meta["normalization"]["alpha"])
     model = StreamModel(cfg, frame=meta["frame"], skill=meta["skill"], task=meta["task"], norm=norm,
                         variance=VarianceTable(tensors["variance.logvar"]), mixture=mixture)
-    state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+    state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     try:
-        model.net.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"{path}: weights do not match the stored config ({e})") from e
     return model.eval()

@@ -18,6 +18,11 @@ def stream_inputs(model: StreamModel, ee_pose: torch.Tensor, held: dict[str, tor
     return frame, g.to_local(ee_pose, frame), context
 
 
+def binary_gripper(value: torch.Tensor) -> torch.Tensor:
+    """Every demo commands the gripper fully open (1) or closed (-1); execute the flow's sign."""
+    return torch.where(value >= 0, 1.0, -1.0).to(value.dtype)
+
+
 class SingleStreamPolicy:
     """Samples the current skill's stream and maps its chunk to world.
 
@@ -50,7 +55,7 @@ class SingleStreamPolicy:
                                      generator=self.generator)
             local, gr = model.to_local_poses(z1)
             poses[rows] = g.to_world(local, frame[:, None])
-            grip[rows] = gr.clamp(-1, 1)
+            grip[rows] = binary_gripper(gr)
             prog[rows] = heads.progress
         return Chunk(poses=poses, gripper=grip, progress=prog,
                      diagnostics={"stream_samples": poses[:, None].clone()})

@@ -99,8 +99,11 @@ class StreamModel(nn.Module):
         self.cfg, self.frame, self.skill, self.task = cfg, frame, skill, task
         self.norm, self.variance, self.mixture = norm, variance, mixture
         cond_dim = (FEATURE_DIM if cfg.condition else 0) + POSE_FEATURE_DIM * len(cfg.context)
-        self.c_out = 7 + 1 + cfg.logvar_dims
-        self.net = build_network(cfg.net, FEATURE_DIM, self.c_out, cond_dim, cfg.horizon)
+        self.net = build_network(cfg.net, FEATURE_DIM, 7, cond_dim, cfg.horizon)
+        # Progress and logvar get their own small MLP: they share no capacity with the
+        # velocity, and read the (noisy) chunk itself, so they work without conditioning too.
+        self.heads = build_network(NetConfig(kind="mlp", hidden=256, layers=2), FEATURE_DIM,
+                                   1 + cfg.logvar_dims, cond_dim, cfg.horizon)
 
     @property
     def name(self) -> str:
@@ -135,12 +138,14 @@ class StreamModel(nn.Module):
         B = z.shape[0]
         t = torch.as_tensor(t, dtype=torch.float32).expand(B) if torch.as_tensor(t).ndim == 0 else t
         dt = next(self.net.parameters()).dtype
-        out = self.net(self.state_features(z).to(dt), t.to(dt), cond.to(dt)).to(z.dtype)
+        feats, t, cond = self.state_features(z).to(dt), t.to(dt), cond.to(dt)
+        out = self.net(feats, t, cond).to(z.dtype)
+        heads = self.heads(feats, t, cond).to(z.dtype)
         # The net predicts the angular velocity in the stream's frame; rotating it into the
         # body frame of z here spares the net from learning that rotation itself.
         omega = g.quat_rotate(g.quat_conj(z[..., 3:7]), out[..., 3:6])
         velocity = torch.cat([out[..., :3], omega, out[..., 6:7]], dim=-1)
-        return StreamOutput(velocity=velocity, progress=torch.sigmoid(out[..., 7]), logvar=out[..., 8:])
+        return StreamOutput(velocity=velocity, progress=torch.sigmoid(heads[..., 0]), logvar=heads[..., 1:])
 
     def prior_sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor,
                      generator: torch.Generator | None = None) -> torch.Tensor:

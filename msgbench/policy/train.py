@@ -39,8 +39,9 @@ class TrainConfig:
     warmup: int = 50
     ema: float = 0.99
     seed: int = 0
-    progress_weight: float = 0.1
+    progress_weight: float = 1.0
     logvar_weight: float = 0.1
+    rotation_weight: float = 10.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1:
@@ -94,7 +95,7 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
     gen = torch.Generator().manual_seed(train.seed)
     model = build_stream(samples, cfg, frame=frame, skill=skill, task=task)
     ema = copy.deepcopy(model).requires_grad_(False)
-    opt = torch.optim.AdamW(model.net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
 
     x1 = model.from_local_poses(samples.chunk, samples.gripper)  # (M, T, 8) model units
     cond_all = model.condition(samples.obs, samples.gripper_now, samples.context)
@@ -103,13 +104,14 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
         lv = grouped(lv)
     lv_target = model.norm.to_model("logvar", lv, linear=slice(0, 3 if cfg.logvar_dims == 6 else 1))
     M = len(samples)
+    vel_weight = torch.tensor([1.0] * 3 + [train.rotation_weight] * 3 + [1.0], dtype=x1.dtype)
     for step in range(train.steps):
         idx = torch.randint(M, (train.batch,), generator=gen)
         z0 = model.prior_sample(samples.obs[idx], samples.gripper_now[idx], generator=gen)
         t = torch.rand(len(idx), generator=gen, dtype=torch.float64)
         zt = geodesic(z0, x1[idx], t)
         out = model(zt, t, cond_all[idx])
-        fm = (out.velocity - target_velocity(z0, x1[idx])).square().sum(-1).mean()
+        fm = ((out.velocity - target_velocity(z0, x1[idx])).square() * vel_weight).sum(-1).mean()
         prog = (out.progress - samples.progress[idx]).square().mean()
         logv = (out.logvar - lv_target[idx]).square().mean()
         loss = fm + train.progress_weight * prog + train.logvar_weight * logv
@@ -121,9 +123,9 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
         loss.backward()
         opt.step()
         with torch.no_grad():
-            for pe, pm in zip(ema.net.parameters(), model.net.parameters()):
+            for pe, pm in zip(ema.parameters(), model.parameters()):
                 pe.lerp_(pm, 1 - train.ema)
-            for be, bm in zip(ema.net.buffers(), model.net.buffers()):
+            for be, bm in zip(ema.buffers(), model.buffers()):
                 be.copy_(bm)
         if progress is not None:
             progress(step + 1, float(loss))

@@ -1,0 +1,83 @@
+"""Single-stream baselines on real ManiSkill episodes: success with 95% Wilson intervals (not a test).
+
+    python benchmarks/baseline_table.py --tasks PickCube StackCube --demos 10 --episodes 30
+
+Streams are cached (MSGBENCH_CACHE), so a rerun only evaluates; results are appended to
+--out as JSON lines, and finished (task, baseline) rows are skipped on a rerun.
+Evaluation seeds start at 10_000, disjoint from the demo seeds (0..).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from msgbench.data.demos import get_demos
+from msgbench.data.skills import skill_timeouts
+from msgbench.policy.baselines import BASELINES, baseline_streams
+from msgbench.policy.single import SingleStreamPolicy
+from msgbench.policy.store import get_stream
+from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import TrainConfig
+from msgbench.report.stats import wilson_interval
+from msgbench.tasks.env import make_env
+from msgbench.tasks.registry import get_task
+from msgbench.tasks.rollout import EVAL_SEED_START, RolloutConfig, run_episode
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube"])
+    parser.add_argument("--baselines", nargs="+", default=list(BASELINES))
+    parser.add_argument("--demos", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--train-steps", type=int, default=TrainConfig().steps)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/benchmarks/baseline_table.jsonl"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = set()
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            r = json.loads(line)
+            done.add((r["task"], r["baseline"], r["demos"], r["episodes"], r["train_steps"]))
+    cfg, train = StreamConfig(), TrainConfig(steps=args.train_steps, seed=args.seed)
+    for task in args.tasks:
+        spec = get_task(task)
+        demos = get_demos(spec, args.demos, 0)
+        timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills)
+        env = make_env(spec)
+        for base in args.baselines:
+            if (task, base, args.demos, args.episodes, args.train_steps) in done:
+                continue
+            t0 = time.perf_counter()
+            streams, train_s = [], 0.0
+            for choice in baseline_streams(spec, base):
+                t1 = time.perf_counter()
+                model, cached = get_stream(demos, choice, cfg, train)
+                if not cached:
+                    train_s += time.perf_counter() - t1
+                streams.append(model)
+            policy = SingleStreamPolicy(streams, seed=args.seed)
+            wins, t_eval = 0, time.perf_counter()
+            for i in range(args.episodes):
+                ep = run_episode(spec, env, policy, EVAL_SEED_START + i, RolloutConfig(skill_timeouts=timeouts))
+                wins += ep.success
+            lo, hi = wilson_interval(wins, args.episodes)
+            row = dict(task=task, baseline=base, demos=args.demos, episodes=args.episodes,
+                       train_steps=args.train_steps, success=wins / args.episodes, successes=wins,
+                       ci95=[lo, hi], train_seconds=train_s, eval_seconds=time.perf_counter() - t_eval,
+                       total_seconds=time.perf_counter() - t0)
+            print(json.dumps(row), flush=True)
+            with open(args.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

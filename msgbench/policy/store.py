@@ -1,0 +1,49 @@
+"""Trained streams cached by content key: every option that changes a stream, and nothing else.
+
+A stream is shared by every policy (baseline or MSG composer) that uses it: the key
+holds the demo set, the skill, the frame, the stream config and the training config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from msgbench.data.dataset import stream_samples
+from msgbench.data.demos import DemoSet, cache_root
+from msgbench.policy.baselines import StreamChoice
+from msgbench.policy.checkpoint import FORMAT_VERSION, load_stream, save_stream
+from msgbench.policy.stream import StreamConfig, StreamModel
+from msgbench.policy.train import TrainConfig, train_stream
+
+
+def stream_key(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig) -> str:
+    payload = dict(format=FORMAT_VERSION, demos=demos.key, task=demos.task, skill=choice.skill,
+                   frame=choice.frame, context=list(choice.context), config=cfg.to_dict(),
+                   train=train.to_dict())
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def stream_path(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig,
+                root: Path | None = None) -> Path:
+    safe_frame = choice.frame.replace(":", "-")
+    key = stream_key(demos, choice, cfg, train)
+    return (root or cache_root()) / "streams" / demos.task / f"s{choice.skill}-{safe_frame}-{key}.safetensors"
+
+
+def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig, *,
+               root: Path | None = None,
+               progress: Callable[[int, float], None] | None = None) -> tuple[StreamModel, bool]:
+    """The cached stream for these options, trained now if absent. Returns (model, was_cached)."""
+    cfg = dataclasses.replace(cfg, context=tuple(choice.context))
+    path = stream_path(demos, choice, cfg, train, root)
+    if path.exists():
+        return load_stream(path), True
+    samples = stream_samples(demos.demos, choice.skill, choice.frame, cfg.horizon, cfg.frame_rule, choice.context)
+    model = train_stream(samples, cfg, train, frame=choice.frame, skill=choice.skill, task=demos.task,
+                         progress=progress)
+    save_stream(model, path, extra=dict(demos=demos.key, seeds=demos.meta.get("seeds")))
+    return model, False

@@ -1,0 +1,1 @@
+"""Tables, plots and reports from results files (never imports torch models)."""

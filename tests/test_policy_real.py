@@ -1,0 +1,76 @@
+"""Streams trained on real PickCube demos: they reproduce the demos and drive the rollout loop."""
+
+import pytest
+import torch
+
+import msgbench.geometry as g
+from msgbench.data.dataset import stream_samples
+from msgbench.data.demos import get_demos
+from msgbench.policy.baselines import baseline_streams
+from msgbench.policy.single import SingleStreamPolicy
+from msgbench.policy.store import get_stream
+from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import TrainConfig, build_stream, flow_loss
+from msgbench.tasks.env import make_env
+from msgbench.tasks.registry import get_task
+from msgbench.tasks.rollout import EVAL_SEED_START, RolloutConfig, run_episode
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+TRAIN = TrainConfig(steps=500, batch=128)
+
+
+@pytest.fixture(scope="module")
+def five_demos(demo_cache):
+    return get_demos(get_task("PickCube"), 5, 0, root=demo_cache)
+
+
+@pytest.fixture(scope="module")
+def object_streams(five_demos, demo_cache):
+    torch.set_num_threads(1)
+    spec = get_task("PickCube")
+    return [get_stream(five_demos, c, StreamConfig(), TRAIN, root=demo_cache)[0]
+            for c in baseline_streams(spec, "object_frame")]
+
+
+def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(five_demos, object_streams):
+    model = object_streams[0]  # skill 0 (reach and grasp) in the cube frame
+    samples = stream_samples(five_demos.demos, 0, "cube")
+    untrained = build_stream(samples, model.cfg, frame="cube", skill=0, task="PickCube")
+    assert flow_loss(model, samples) < 0.5 * flow_loss(untrained, samples)
+    z1, heads = model.sample(samples.obs, samples.gripper_now, steps=10,
+                             generator=torch.Generator().manual_seed(0))
+    poses, grip = model.to_local_poses(z1)
+    pos_err = (poses[..., :3] - samples.chunk[..., :3]).norm(dim=-1)
+    assert float(pos_err.mean()) < 0.02, float(pos_err.mean())  # metres, at the training states
+    executed = torch.where(grip >= 0, 1.0, -1.0).to(grip.dtype)  # the policy executes the sign
+    assert float((executed == samples.gripper).double().mean()) > 0.9
+    assert float((heads.progress - samples.progress).abs().mean()) < 0.15
+
+
+def test_streams_are_cached_by_content_key(five_demos, object_streams, demo_cache):
+    spec = get_task("PickCube")
+    choice = baseline_streams(spec, "object_frame")[0]
+    again, cached = get_stream(five_demos, choice, StreamConfig(), TRAIN, root=demo_cache)
+    assert cached
+    obs = torch.tensor([[0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    a = again.sample(obs, torch.ones(1, dtype=torch.float64), steps=2, generator=torch.Generator().manual_seed(1))
+    b = object_streams[0].sample(obs, torch.ones(1, dtype=torch.float64), steps=2,
+                                 generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a[0], b[0])
+
+
+def test_single_stream_policy_drives_the_rollout(object_streams):
+    spec = get_task("PickCube")
+    env = make_env(spec)
+    try:
+        ep = run_episode(spec, env, SingleStreamPolicy(object_streams), EVAL_SEED_START,
+                         RolloutConfig(max_steps=48))
+    finally:
+        env.close()
+    assert ep.steps == 48 and len(ep.calls) == 6
+    moved = float((ep.trajectory[-1, :3] - ep.trajectory[0, :3]).norm())
+    assert moved > 0.05  # the policy's chunks were executed: the TCP travelled towards the cube
+    samples = ep.diagnostics[0]["stream_samples"]
+    assert samples.shape == (1, 1, 16, 7)
+    assert torch.isfinite(samples).all()
+    assert torch.allclose(samples[..., 3:].norm(dim=-1), torch.ones(1, 1, 16, dtype=samples.dtype), atol=1e-6)
