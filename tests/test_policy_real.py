@@ -3,7 +3,6 @@
 import pytest
 import torch
 
-import msgbench.geometry as g
 from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import get_demos
 from msgbench.policy.baselines import baseline_streams

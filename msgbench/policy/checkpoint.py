@@ -7,7 +7,6 @@ import json
 import os
 from pathlib import Path
 
-import torch
 
 from msgbench.policy.priors import MixtureData
 from msgbench.policy.stream import StreamConfig, StreamModel

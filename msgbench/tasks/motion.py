@@ -128,6 +128,15 @@ class Motion:
         self.gripper = float(value)
         self.hold(steps)
 
+    def grasp(self, grasp: torch.Tensor, *, approach: float = 0.05, close_steps: int = 8) -> None:
+        """Approach ``grasp`` (1, 7) from ``approach`` metres back along the gripper's own z,
+        descend slowly, settle, and close the gripper."""
+        back = g.identity_pose(1, dtype=DTYPE)
+        back[:, 2] = -approach
+        self.move_to(g.compose(grasp, back))
+        self.move_to(grasp, lin_speed=0.006, settle=2)
+        self.set_gripper(GRIPPER_CLOSED, steps=close_steps)
+
     def next_skill(self) -> None:
         """Start the next skill: the following steps carry the next skill id."""
         self.skill += 1

@@ -9,7 +9,7 @@ import torch
 import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_CLOSED, GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import GRIPPER_OPEN, Motion
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
 
@@ -27,9 +27,7 @@ def expert(m: Motion) -> None:
     # on the grasp and the peg cannot pivot in the fingers.
     approach = (math.sin(TILT), 0.0, -math.cos(TILT))
     grasp = grasp_pose(m, u.peg, approaching=approach, center=m.pose("peg")[0, :3].numpy())
-    m.move_to(g.compose(grasp, _offset(z=-0.05)))
-    m.move_to(grasp, lin_speed=0.006, settle=2)
-    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.grasp(grasp)
     m.next_skill()
     m.move_by((0.0, 0.0, 0.04))  # off the table before turning
     # Pitch the hand back by 90 degrees about world y, so the peg turns vertical (pitching
@@ -45,12 +43,6 @@ def expert(m: Motion) -> None:
     drop = float(m.pose("peg")[0, 2]) - (HALF_LENGTH + 0.003)
     m.move_by((0.0, 0.0, -drop), lin_speed=0.006, settle=3)
     m.set_gripper(GRIPPER_OPEN, steps=8)
-
-
-def _offset(z: float) -> torch.Tensor:
-    out = g.identity_pose(1, dtype=torch.float64)
-    out[:, 2] = z
-    return out
 
 
 SPEC = register(

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import torch
 
-import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_CLOSED, Motion
+from msgbench.tasks.motion import Motion
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
 
@@ -15,20 +13,12 @@ from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
 def expert(m: Motion) -> None:
     u = m.unwrapped
     grasp = grasp_pose(m, u.cube)
-    m.move_to(g.compose(grasp, _offset(z=-0.05)))
-    m.move_to(grasp, lin_speed=0.006, settle=2)
-    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.grasp(grasp)
     m.next_skill()
     goal = m.pose("goal_site")
     target = m.target.clone()
     target[:, :3] = goal[:, :3]
     m.move_to(target, lin_speed=0.01, settle=10)
-
-
-def _offset(z: float) -> torch.Tensor:
-    out = g.identity_pose(1, dtype=torch.float64)
-    out[:, 2] = z
-    return out
 
 
 SPEC = register(

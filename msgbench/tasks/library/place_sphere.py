@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import torch
 
-import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_CLOSED, GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import GRIPPER_OPEN, Motion
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
 
@@ -18,9 +17,7 @@ RELEASE_Z = 0.05  # sphere-centre height over the bin origin at release: fingers
 def expert(m: Motion) -> None:
     u = m.unwrapped
     grasp = grasp_pose(m, u.obj)
-    m.move_to(g.compose(grasp, _offset(z=-0.05)))
-    m.move_to(grasp, lin_speed=0.006, settle=2)
-    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.grasp(grasp)
     m.next_skill()
     m.move_by((0.0, 0.0, 0.05))  # lift clear of the bin walls (top at z = 0.015)
     for settle in (3, 2):  # carry, then re-aim on the settled sphere position
@@ -29,12 +26,6 @@ def expert(m: Motion) -> None:
         target[:, :3] += over - m.pose("obj")[:, :3]
         m.move_to(target, settle=settle)
     m.set_gripper(GRIPPER_OPEN, steps=15)  # drop, then wait for the sphere to come to rest
-
-
-def _offset(z: float) -> torch.Tensor:
-    out = g.identity_pose(1, dtype=torch.float64)
-    out[:, 2] = z
-    return out
 
 
 SPEC = register(

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import torch
 
-import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_CLOSED, GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import GRIPPER_OPEN, Motion
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
 
@@ -17,9 +16,7 @@ SIDE = 0.04  # cube side length
 def expert(m: Motion) -> None:
     u = m.unwrapped
     grasp = grasp_pose(m, u.cubeA)  # fingers close across the cube's faces, yaw-aligned
-    m.move_to(g.compose(grasp, _offset(z=-0.05)))
-    m.move_to(grasp, lin_speed=0.006, settle=2)
-    m.set_gripper(GRIPPER_CLOSED, steps=8)
+    m.grasp(grasp)
     m.next_skill()
     # Lift clear of cube B's top (z = 0.04), then carry over it.
     m.move_by((0.0, 0.0, 0.06))
@@ -34,12 +31,6 @@ def expert(m: Motion) -> None:
     target[:, :3] += on - m.pose("cubeA")[:, :3]
     m.move_to(target, lin_speed=0.006, settle=2)
     m.set_gripper(GRIPPER_OPEN, steps=6)
-
-
-def _offset(z: float) -> torch.Tensor:
-    out = g.identity_pose(1, dtype=torch.float64)
-    out[:, 2] = z
-    return out
 
 
 SPEC = register(
