@@ -8,6 +8,7 @@ import torch
 
 from msgbench.tasks.motion import DTYPE, world_pose
 from msgbench.tasks.spec import EE_FRAME, FrameReader, TaskSpec
+from msgbench.tasks.variation import SpawnScale, Variation, scaled_env_id
 
 CPU_DEFAULTS = dict(
     obs_mode="state",
@@ -18,12 +19,14 @@ CPU_DEFAULTS = dict(
 )
 
 
-def make_env(spec: TaskSpec, *, render: bool = False, **overrides: Any):
+def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = None, **overrides: Any):
     """``gym.make`` the task's env on the CPU with ``pd_ee_pose`` control.
 
     Args:
         spec: the task.
         render: give the env a CPU render backend and ``render_mode="rgb_array"``.
+        variation: ``spawn_scale`` / ``object_scale`` options over the spec's defaults
+            (see :mod:`msgbench.tasks.variation`).
         overrides: extra ``gym.make`` kwargs, applied last.
     """
     import gymnasium as gym
@@ -37,7 +40,18 @@ def make_env(spec: TaskSpec, *, render: bool = False, **overrides: Any):
     if render:
         kwargs.update(render_backend="cpu", render_mode="rgb_array")
     kwargs.update(overrides)
-    return gym.make(spec.env_id, **kwargs)
+    var = Variation.from_options({**spec.variation, **(variation or {})})
+    env_id = spec.env_id
+    if var.object_scale != 1.0:
+        if not spec.size_attrs:
+            raise ValueError(f"task {spec.name} has no procedural object size; object_scale must be 1")
+        env_id = scaled_env_id(spec.env_id, tuple(spec.size_attrs), var.object_scale)
+    env = gym.make(env_id, **kwargs)
+    if var.spawn_scale != 1.0:
+        if not spec.spawn_groups:
+            raise ValueError(f"task {spec.name} declares no spawn groups; spawn_scale must be 1")
+        env = SpawnScale(env, spec.spawn_groups, spec.spawn_center, var.spawn_scale)
+    return env
 
 
 def actor(name: str) -> FrameReader:

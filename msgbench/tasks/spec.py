@@ -51,6 +51,10 @@ class TaskSpec:
         env_kwargs: extra ``gym.make`` kwargs (``robot_uids="panda"`` is always set).
         variation: default variation options (for example ``spawn_scale``).
         description: one line for ``msgbench list tasks``.
+        spawn_groups: objects that move together under ``spawn_scale``, anchor first
+            (see :mod:`msgbench.tasks.variation`); empty: the knob is not offered.
+        spawn_center: world xy (m) about which ``spawn_scale`` scales.
+        size_attrs: env attributes multiplied by ``object_scale`` before the scene is built.
     """
 
     name: str
@@ -64,6 +68,9 @@ class TaskSpec:
     env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     variation: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     description: str = ""
+    spawn_groups: tuple[tuple[str, ...], ...] = ()
+    spawn_center: tuple[float, float] = (0.0, 0.0)
+    size_attrs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         known = set(self.frames) | {EE_FRAME}

@@ -54,6 +54,8 @@ SPEC = register(
         frames={"peg": actor("peg")},
         skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("upright", (EE_FRAME, "peg"))),
         expert=expert,
+        spawn_groups=(("peg",),),
+        spawn_center=(0.0, 0.0),
         description="grasp a lying peg and stand it upright on the table",
     )
 )

@@ -63,6 +63,8 @@ SPEC = register(
         frames={"handle": actor("handle_link")},
         skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("open", (EE_FRAME, "handle"))),
         expert=expert,
+        spawn_groups=(("cabinet",),),
+        spawn_center=(0.3, 0.0),
         description="grasp a cabinet drawer's handle bar and pull the drawer open (built in code)",
     )
 )

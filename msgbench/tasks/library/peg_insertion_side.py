@@ -76,6 +76,8 @@ SPEC = register(
         frames={"peg": actor("peg"), "box": actor("box"), "hole": hole_pose},
         skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("insert", ("peg", "hole"))),
         expert=expert,
+        spawn_groups=(("peg", "box"),),
+        spawn_center=(0.0, -0.16),
         description="grasp a peg and insert it sideways into the hole of a box",
     )
 )

@@ -30,6 +30,9 @@ SPEC = register(
         frames={"cube": actor("cube"), "goal": actor("goal_site")},
         skills=(Skill("grasp", (EE_FRAME, "cube")), Skill("carry", ("cube", "goal"))),
         expert=expert,
+        spawn_groups=(("cube",), ("goal_site",)),
+        spawn_center=(0.0, 0.0),
+        size_attrs=("cube_half_size",),
         description="pick the cube and carry it to a goal point in the air",
     )
 )

@@ -37,6 +37,8 @@ SPEC = register(
         frames={"sphere": actor("obj"), "bin": actor("bin")},
         skills=(Skill("grasp", (EE_FRAME, "sphere")), Skill("place", ("sphere", "bin"))),
         expert=expert,
+        spawn_groups=(("obj", "bin"),),
+        spawn_center=(-0.075, 0.0),
         description="pick the sphere and place it in the bin",
     )
 )

@@ -79,6 +79,8 @@ SPEC = register(
         frames={"charger": actor("charger"), "receptacle": actor("receptacle")},
         skills=(Skill("grasp", (EE_FRAME, "charger")), Skill("plug", ("charger", "receptacle"))),
         expert=expert,
+        spawn_groups=(("charger", "receptacle"),),
+        spawn_center=(-0.06, 0.0),
         description="grasp a charger and plug it into a wall receptacle",
     )
 )

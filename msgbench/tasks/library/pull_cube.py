@@ -39,6 +39,8 @@ SPEC = register(
         frames={"cube": actor("obj"), "goal": actor("goal_region")},
         skills=(Skill("reach", (EE_FRAME, "cube")), Skill("pull", ("cube", "goal"))),
         expert=expert,
+        spawn_groups=(("obj", "goal_region"),),
+        spawn_center=(0.0, 0.0),
         description="pull the cube back into the goal region on the table",
     )
 )

@@ -42,6 +42,9 @@ SPEC = register(
         frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB")},
         skills=(Skill("grasp", (EE_FRAME, "cubeA")), Skill("stack", ("cubeA", "cubeB"))),
         expert=expert,
+        spawn_groups=(("cubeA", "cubeB"),),
+        spawn_center=(0.0, 0.0),
+        size_attrs=("cube_half_size",),
         description="pick cube A and stack it on cube B",
     )
 )

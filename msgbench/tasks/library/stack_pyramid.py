@@ -134,6 +134,9 @@ SPEC = register(
             Skill("placeC", ("cubeC", "cubeA", "cubeB")),
         ),
         expert=expert,
+        spawn_groups=(("cubeA", "cubeB", "cubeC"),),
+        spawn_center=(0.0, 0.0),
+        size_attrs=("cube_half_size",),
         description="put the red cube beside the green one, then the blue cube on top of both",
     )
 )

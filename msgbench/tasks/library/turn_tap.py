@@ -54,6 +54,8 @@ SPEC = register(
         frames={"handle": actor("handle_link")},
         skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("turn", (EE_FRAME, "handle"))),
         expert=expert,
+        spawn_groups=(("tap",),),
+        spawn_center=(0.05, 0.12),
         description="grasp a tap's lever and turn it about its spindle (built in code)",
     )
 )
