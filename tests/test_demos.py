@@ -90,6 +90,14 @@ def test_expert_skill_labels_and_gripper_fallback_agree_on_a_known_demo(pick_dem
         assert spans(fallback)[0] == (0, e0 - 8)
 
 
+def test_gripper_skill_source_relabels_demos(pick_demos, demo_cache):
+    relabelled = get_demos(get_task("PickCube"), 3, 0, root=demo_cache, skills="gripper")
+    for d, orig in zip(relabelled.demos, pick_demos.demos):
+        assert spans(d.skill)[0][1] == spans(orig.skill)[0][1] - 8
+    with pytest.raises(ValueError, match="unknown skill source"):
+        get_demos(get_task("PickCube"), 3, 0, root=demo_cache, skills="phase")
+
+
 def test_local_dataset_inverts_to_world(pick_demos):
     samples = stream_samples(pick_demos.demos, skill=1, frame="cube", horizon=16)
     d0 = pick_demos.demos[0]

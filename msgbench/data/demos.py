@@ -215,10 +215,26 @@ def write_demo_set(spec, n: int, seed: int, dest: Path, **kwargs) -> dict[str, A
     return meta
 
 
-def get_demos(spec, n: int, seed: int = 0, *, root: Path | None = None,
+SKILL_SOURCES = ("expert", "gripper")
+
+
+def relabel_skills(ds: DemoSet, source: str, n_skills: int | None = None) -> DemoSet:
+    """Skill labels from the expert (as stored) or, for demos from elsewhere, from gripper events."""
+    if source not in SKILL_SOURCES:
+        raise ValueError(f"unknown skill source {source!r}; allowed: {', '.join(SKILL_SOURCES)}")
+    if source == "gripper":
+        from msgbench.data.skills import segment_by_gripper
+
+        for d in ds.demos:
+            d.skill = segment_by_gripper(d.gripper, n_skills)
+    return ds
+
+
+def get_demos(spec, n: int, seed: int = 0, *, root: Path | None = None, skills: str = "expert",
               progress: Callable[[int, int], None] | None = None) -> DemoSet:
     """The cached demo set for (task, expert version, seeds, env kwargs), recorded if absent.
 
+    ``skills`` picks the skill labels: the expert's own, or gripper-event splitting.
     A corrupt entry raises DemoFileError rather than being reused or silently replaced.
     """
     key = demo_key(spec.name, spec.env_id, spec.expert_version, seed, n,
@@ -226,7 +242,7 @@ def get_demos(spec, n: int, seed: int = 0, *, root: Path | None = None,
     dest = (root or cache_root()) / "demos" / spec.name / key
     if not dest.exists():
         write_demo_set(spec, n, seed, dest, progress=progress)
-    return load_demo_set(dest)
+    return relabel_skills(load_demo_set(dest), skills, spec.n_skills)
 
 
 def load_demo_set(path: Path) -> DemoSet:
