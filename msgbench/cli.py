@@ -103,6 +103,56 @@ def demos(
 
 
 @app.command()
+def train(
+    task: str = typer.Argument(..., help="task name (see `msgbench list tasks`)"),
+    n: int = typer.Option(10, "-n", "--num", min=1, help="number of demos"),
+    seed: int = typer.Option(0, "--seed", min=0, help="first demo seed, and the training seed"),
+    streams: str = typer.Option("msg", help="which streams: msg (every skill's frames) or a baseline: "
+                                "start_frame, object_frame, acpl, global"),
+    steps: int = typer.Option(1500, min=1, help="optimiser steps per stream"),
+) -> None:
+    """Train (or reuse from the cache) the streams of TASK on N demos, with a progress bar each.
+
+    Streams are cached by content key, so every composer and baseline that needs a stream
+    trains it once. Prints each checkpoint's path.
+    """
+    import torch
+    from rich.progress import Progress
+
+    from msgbench.data.demos import get_demos
+    from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
+    from msgbench.policy.store import get_stream, stream_path
+    from msgbench.policy.stream import StreamConfig
+    from msgbench.policy.train import TrainConfig
+    from msgbench.tasks.registry import UnknownTaskError, get_task
+
+    try:
+        spec = get_task(task)
+    except UnknownTaskError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    if streams == "msg":
+        choices = [c for skill in msg_streams(spec) for c in skill]
+    elif streams in BASELINES:
+        choices = baseline_streams(spec, streams)
+    else:
+        typer.echo(f"error: --streams must be msg or one of {', '.join(BASELINES)}, got {streams!r}", err=True)
+        raise typer.Exit(2)
+    torch.set_num_threads(1)  # one core per process: two threads were several times slower here
+    demos = get_demos(spec, n, seed)
+    cfg, train_cfg = StreamConfig(), TrainConfig(steps=steps, seed=seed)
+    with Progress() as bar:
+        for choice in choices:
+            job = bar.add_task(f"skill {choice.skill} {choice.frame}", total=steps)
+            _, cached = get_stream(demos, choice, cfg, train_cfg,
+                                   progress=lambda done, loss, job=job: bar.update(job, completed=done))
+            bar.update(job, completed=steps, description=f"skill {choice.skill} {choice.frame}"
+                       + (" (cached)" if cached else ""))
+    for choice in choices:
+        typer.echo(str(stream_path(demos, choice, cfg, train_cfg)))
+
+
+@app.command()
 def version() -> None:
     """Print the msgbench version."""
     import importlib.metadata

@@ -29,6 +29,7 @@ def stream_key(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: T
 
 def stream_path(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig,
                 root: Path | None = None) -> Path:
+    cfg = dataclasses.replace(cfg, context=tuple(choice.context))  # the choice decides the context
     safe_frame = choice.frame.replace(":", "-")
     key = stream_key(demos, choice, cfg, train)
     return (root or cache_root()) / "streams" / demos.task / f"s{choice.skill}-{safe_frame}-{key}.safetensors"
@@ -39,7 +40,7 @@ def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: T
                progress: Callable[[int, float], None] | None = None) -> tuple[StreamModel, bool]:
     """The cached stream for these options, trained now if absent. Returns (model, was_cached)."""
     cfg = dataclasses.replace(cfg, context=tuple(choice.context))
-    path = stream_path(demos, choice, cfg, train, root)
+    path = stream_path(demos, choice, cfg, train, root)  # same key as the caller's cfg
     if path.exists():
         return load_stream(path), True
     samples = stream_samples(demos.demos, choice.skill, choice.frame, cfg.horizon, cfg.frame_rule, choice.context)

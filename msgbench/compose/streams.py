@@ -1,0 +1,187 @@
+"""World-frame view of one stream, the abstraction every composer works on.
+
+A stream lives in its frame f (world pose F_f, (B, 7)) and in model units: positions
+``x_model = (x_local - shift) / alpha`` with ONE isotropic alpha (``policy.units``).
+Its field maps a local model-unit state to a local model-unit velocity (plus optional
+progress and logvar heads). Seen from world (DESIGN.md, "Conventions"):
+
+- state: ``z_local = F_f^-1 z_world``, then positions to model units;
+- velocity: ``v_world = R_f (alpha v_lin)``, body angular and gripper unchanged;
+- logvar: + 2 log alpha on the position part, then ``diag(R Sigma R^T)`` (6D; 2D
+  groups are isotropic and stay).
+
+Shapes: states (B, K, T, 8) = [pos(3), quat wxyz(4), gripper(1)], velocities
+(B, K, T, 7) = [linear(3), body angular(3), gripper(1)]. B envs, K particles, T horizon.
+Frames (B, 7) broadcast over K and T.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import torch
+
+import msgbench.geometry as g
+from msgbench.policy.flow import join, split
+from msgbench.policy.units import Normalizer
+
+
+@dataclasses.dataclass
+class FieldOut:
+    """A local field's output, model units: velocity (B, K, T, 7); progress (B, K, T) or None;
+    logvar (B, K, T, L) or None, L = 6 or 2."""
+
+    velocity: torch.Tensor
+    progress: torch.Tensor | None = None
+    logvar: torch.Tensor | None = None
+
+
+@dataclasses.dataclass
+class StreamEval:
+    """A stream evaluated at a world state, world units: velocity (B, K, T, 7); progress
+    (B, K, T) or None; logvar (B, K, T, L) or None."""
+
+    velocity: torch.Tensor
+    progress: torch.Tensor | None = None
+    logvar: torch.Tensor | None = None
+
+
+@dataclasses.dataclass
+class GaussianPrior:
+    """A stream's prior in its own local MODEL units, isotropic per group.
+
+    mean: (B, T, 8) local model-unit state (quaternion = rotation mean);
+    pos_std: model units; rot_std: radians (body frame); grip_std: gripper units.
+    """
+
+    mean: torch.Tensor
+    pos_std: float
+    rot_std: float
+    grip_std: float
+
+    def sample(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K, T, 8) local model-unit draws."""
+        B, T, _ = self.mean.shape
+        dt = self.mean.dtype
+        eps = torch.randn(B, K, T, 7, generator=generator, dtype=dt)
+        p, q, gr = split(self.mean[:, None])
+        pos = p + self.pos_std * eps[..., :3]
+        quat = g.quat_mul(q.expand(B, K, T, 4), g.quat_exp(self.rot_std * eps[..., 3:6]))
+        grip = gr + self.grip_std * eps[..., 6:]
+        return join(pos, quat, grip)
+
+
+class FrameStream:
+    """One stream seen from world.
+
+    Args:
+        field: ``(z_model (B, K, T, 8), t scalar tensor) -> FieldOut`` in local model units.
+        frame: (B, 7) world pose of the stream's frame, wxyz.
+        prior: the stream's own prior (local model units).
+        norm: the stream's position normaliser (shift, alpha); identity by default.
+        name: for messages.
+    """
+
+    def __init__(self, field: Callable[[torch.Tensor, torch.Tensor], FieldOut], frame: torch.Tensor,
+                 prior: GaussianPrior, *, norm: Normalizer | None = None, name: str = "stream"):
+        self.field, self.prior, self.name = field, prior, name
+        self.frame = g.check_pose(frame, "frame")
+        if self.frame.ndim != 2:
+            raise ValueError(f"frame must be (B, 7), got {tuple(frame.shape)}")
+        self.norm = norm or Normalizer((0.0, 0.0, 0.0), 1.0)
+
+    @property
+    def _f(self) -> torch.Tensor:  # (B, 1, 1, 7): broadcasts over K, T
+        return self.frame[:, None, None]
+
+    # ------------------------------------------------------------ states
+    def to_model(self, z_world: torch.Tensor) -> torch.Tensor:
+        """World state (B, K, T, 8) -> local model-unit state (B, K, T, 8)."""
+        local = g.to_local(z_world[..., :7], self._f.to(z_world.dtype))
+        pos = self.norm.to_model("position", local[..., :3])
+        return join(pos, local[..., 3:], z_world[..., 7:])
+
+    def to_world(self, z_model: torch.Tensor) -> torch.Tensor:
+        """Local model-unit state (B, K, T, 8) -> world state (B, K, T, 8)."""
+        pose = torch.cat([self.norm.to_world("position", z_model[..., :3]), z_model[..., 3:7]], -1)
+        return join(*g.to_world(pose, self._f.to(z_model.dtype)).split([3, 4], -1), z_model[..., 7:])
+
+    def velocity_to_world(self, v_model: torch.Tensor) -> torch.Tensor:
+        """(B, K, T, 7) model-unit local velocity -> world velocity."""
+        return g.velocity_to_world(self.norm.to_world("velocity", v_model), self._f.to(v_model.dtype))
+
+    def logvar_to_world(self, logvar: torch.Tensor) -> torch.Tensor:
+        """(B, K, T, L) model-unit local logvar -> world-unit world-frame logvar."""
+        L = logvar.shape[-1]
+        if L not in (2, 6):
+            raise ValueError(f"stream {self.name}: logvar must have 6 or 2 dims, got {L}")
+        lv = self.norm.to_world("logvar", logvar, linear=slice(0, 3 if L == 6 else 1))
+        return g.logvar_to_world(lv, self._f.to(lv.dtype)) if L == 6 else lv
+
+    # ------------------------------------------------------------ evaluation
+    def evaluate(self, z_world: torch.Tensor, t: torch.Tensor) -> StreamEval:
+        """The stream at a shared world state: world velocity (and heads), (B, K, T, ·)."""
+        out = self.field(self.to_model(z_world), torch.as_tensor(t, dtype=z_world.dtype))
+        return StreamEval(
+            velocity=self.velocity_to_world(out.velocity),
+            progress=out.progress,
+            logvar=None if out.logvar is None else self.logvar_to_world(out.logvar),
+        )
+
+    # ------------------------------------------------------------ prior
+    def sample_prior_world(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """K draws (B, K, T, 8) from this stream's prior, mapped to world."""
+        return self.to_world(self.prior.sample(K, generator))
+
+    def prior_world(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """World image of the prior: mean (B, 1, T, 8) and std (3,) [pos m, rot rad, gripper]."""
+        mean = self.to_world(self.prior.mean[:, None])
+        std = torch.tensor([self.prior.pos_std * self.norm.alpha, self.prior.rot_std, self.prior.grip_std],
+                           dtype=mean.dtype)
+        return mean, std
+
+
+def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_now: torch.Tensor, *,
+                      context: torch.Tensor | None = None, cond: torch.Tensor | None = None) -> FrameStream:
+    """A FrameStream from a trained ``policy.stream.StreamModel``.
+
+    Args:
+        model: the StreamModel (velocity in model units, body-frame angular).
+        frame: (B, 7) world pose of the model's frame.
+        ee_local: (B, 7) EE pose in the frame (conditioning and ``pose`` prior mean).
+        grip_now: (B,) current gripper.
+        context: (B, C, 7) context frame poses in the frame, if the stream uses them.
+        cond: optional (B, K, D) per-particle condition (virtual poses); default: the
+            condition from ``ee_local`` shared by all K particles.
+
+    Only the ``pose`` and ``standard`` priors are Gaussian; ``mixture`` is refused here.
+    """
+    pc = model.cfg.prior
+    B, T = ee_local.shape[0], model.cfg.horizon
+    dt = ee_local.dtype
+    if pc.kind == "pose":
+        center = model.norm.to_model("position", ee_local[:, :3])
+        mean = join(center[:, None].expand(B, T, 3), ee_local[:, None, 3:].expand(B, T, 4),
+                    grip_now.to(dt)[:, None, None].expand(B, T, 1))
+        prior = GaussianPrior(mean, pc.pos_std / model.norm.alpha, pc.rot_std, pc.grip_std)
+    elif pc.kind == "standard":
+        mean = torch.zeros(B, T, 8, dtype=dt)
+        mean[..., 3] = 1.0
+        prior = GaussianPrior(mean, 1.0, pc.rot_std, 1.0)
+    else:
+        raise NotImplementedError(
+            f"stream {model.name}: the {pc.kind!r} prior is not Gaussian; composition supports "
+            "'pose' and 'standard' (the mixture MCMC approximation is not built yet)")
+    base = model.condition(ee_local, grip_now, context) if cond is None else None
+
+    def field(z: torch.Tensor, t: torch.Tensor) -> FieldOut:
+        Bz, K = z.shape[:2]
+        c = base[:, None].expand(Bz, K, base.shape[-1]) if cond is None else cond
+        out = model(z.reshape(Bz * K, *z.shape[2:]), t, c.reshape(Bz * K, -1))
+        shape = (Bz, K, z.shape[2])
+        return FieldOut(out.velocity.reshape(*shape, 7), out.progress.reshape(shape),
+                        out.logvar.reshape(*shape, -1))
+
+    return FrameStream(field, frame, prior, norm=model.norm, name=model.name)
+
