@@ -1,6 +1,11 @@
-"""Single-stream baselines on real ManiSkill episodes: success with 95% Wilson intervals (not a test).
+"""Baselines and MSG compositions on real ManiSkill episodes: success with 95% Wilson intervals
+(not a test).
 
-    python benchmarks/baseline_table.py --tasks PickCube StackCube --demos 10 --episodes 30
+    python benchmarks/baseline_table.py --tasks PickCube StackCube --demos 10 --episodes 30 \
+        [--baselines start_frame object_frame acpl global msg:ensemble:exponential msg:mcmc:logvar_2d]
+
+A method is a baseline name or ``msg:<composer>:<weighting>``; every MSG method reuses
+the cached streams (only the composition changes).
 
 Streams are cached (MSGBENCH_CACHE), so a rerun only evaluates; results are appended to
 --out as JSON lines, and finished (task, baseline) rows are skipped on a rerun.
@@ -18,7 +23,8 @@ import torch
 
 from msgbench.data.demos import get_demos
 from msgbench.data.skills import skill_timeouts
-from msgbench.policy.baselines import BASELINES, baseline_streams
+from msgbench.compose.policy import MSGPolicy
+from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
@@ -56,14 +62,21 @@ def main() -> None:
             if (task, base, args.demos, args.episodes, args.train_steps) in done:
                 continue
             t0 = time.perf_counter()
-            streams, train_s = [], 0.0
-            for choice in baseline_streams(spec, base):
+            train_s = 0.0
+
+            def stream(choice):
+                nonlocal train_s
                 t1 = time.perf_counter()
                 model, cached = get_stream(demos, choice, cfg, train)
-                if not cached:
-                    train_s += time.perf_counter() - t1
-                streams.append(model)
-            policy = SingleStreamPolicy(streams, seed=args.seed)
+                train_s += 0.0 if cached else time.perf_counter() - t1
+                return model
+
+            if base.startswith("msg:"):
+                _, composer, weighting = base.split(":")
+                skills = [[stream(c) for c in skill] for skill in msg_streams(spec)]
+                policy = MSGPolicy(skills, composer, weighting, seed=args.seed)
+            else:
+                policy = SingleStreamPolicy([stream(c) for c in baseline_streams(spec, base)], seed=args.seed)
             wins, t_eval = 0, time.perf_counter()
             for i in range(args.episodes):
                 ep = run_episode(spec, env, policy, EVAL_SEED_START + i, RolloutConfig(skill_timeouts=timeouts))

@@ -13,7 +13,13 @@ from msgbench.compose.composers import (
     stream_scores,
     weighted_state_mean,
 )
-from msgbench.compose.streams import FieldOut, FrameStream, GaussianPrior, StreamEval, from_stream_model
+from msgbench.compose.streams import (
+    FieldOut,
+    FrameStream,
+    GaussianPrior,
+    StreamEval,
+    from_stream_model,
+)
 from msgbench.compose.weights import (
     SCHEDULES,
     WEIGHTINGS,

@@ -170,7 +170,7 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
         mean[..., 3] = 1.0
         prior = GaussianPrior(mean, 1.0, pc.rot_std, 1.0)
     else:
-        raise NotImplementedError(
+        raise ValueError(
             f"stream {model.name}: the {pc.kind!r} prior is not Gaussian; composition supports "
             "'pose' and 'standard' (the mixture MCMC approximation is not built yet)")
     base = model.condition(ee_local, grip_now, context) if cond is None else None

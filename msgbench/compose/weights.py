@@ -204,6 +204,11 @@ class Weighting:
         if need == "logvar":
             L = 6 if self.name.endswith("6d") else 2
             lv = inputs.logvar
+            if L == 2 and lv.shape[-1] == 6:
+                # group 6D heads in world: the mean position variance (the trace) is frame-invariant
+                from msgbench.policy.variance import grouped
+
+                lv = grouped(lv)
             if lv.shape[-1] != L:
                 raise ValueError(f"weighting {self.name!r} needs {L}-dim logvar heads, got {lv.shape[-1]}")
             return expand_weights(logvar_weights(lv, normalise=self.normalise))

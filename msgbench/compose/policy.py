@@ -1,0 +1,106 @@
+"""MSGPolicy: trained streams + a composer + a weighting, behind the rollout's ``predict``.
+
+Swapping the composer or the weighting needs no retraining: they are arguments here,
+and the streams are the same objects. It imports no simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from msgbench.compose.composers import ComposeConfig, compose
+from msgbench.compose.streams import from_stream_model
+from msgbench.compose.weights import make_weighting
+from msgbench.policy.api import Chunk
+from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs
+from msgbench.policy.stream import StreamModel
+
+
+def check_skill_streams(skill: int, streams: list[StreamModel]) -> None:
+    """Streams composed together must belong to one skill and share one prior (kind and scales):
+    sample matching maps one world z0 into every frame, which only the same prior makes exact."""
+    if not streams:
+        raise ValueError(f"skill {skill} has no streams")
+    for s in streams:
+        if s.skill != skill:
+            raise ValueError(f"stream {s.name} belongs to skill {s.skill}, not to skill {skill}")
+    priors = {dataclasses.astuple(s.cfg.prior) for s in streams}
+    if len(priors) > 1:
+        raise ValueError(f"skill {skill}: streams were trained with different priors or prior scales "
+                         f"{sorted(priors)}; retrain them with one prior")
+    horizons = {s.cfg.horizon for s in streams}
+    if len(horizons) > 1:
+        raise ValueError(f"skill {skill}: streams predict different horizons {sorted(horizons)}")
+
+
+class MSGPolicy:
+    """Multi-stream policy.
+
+    Args:
+        skills: per skill, its streams in the skill's frame order (source first).
+        composer: ensemble | flow | mcmc | mcmc_matched_steps.
+        weighting: a schedule, logvar_6d/2d, particle_6d/2d, or fixed weights.
+        config: further ComposeConfig fields (steps, particles, mcmc_steps, eta, ...).
+        normalise_weights: False gives the plain score sum (the true product) under MCMC.
+        seed: seeds every draw at each reset, so episodes are reproducible.
+
+    A skill with one stream passes it straight through. The executed chunk is the lead
+    particle's (particle 0). All K particles are conditioned on the true EE pose here.
+    """
+
+    def __init__(self, skills: list[list[StreamModel]], composer: str = "ensemble",
+                 weighting: str = "exponential", *, steps: int = 10, normalise_weights: bool = True,
+                 seed: int = 0, **config):
+        for k, streams in enumerate(skills):
+            check_skill_streams(k, streams)
+        self.skills = skills
+        self.cfg = ComposeConfig(composer=composer, steps=steps, **config)
+        self.weighting = make_weighting(weighting, normalise=normalise_weights)
+        self.seed = seed
+        self.generator = torch.Generator()
+        self._single = [SingleStreamPolicy([s[0]], steps=steps) if len(s) == 1 else None for s in skills]
+        self.reset()
+
+    def with_composition(self, composer: str | None = None, weighting: str | None = None, **config) -> MSGPolicy:
+        """The same trained streams under another composer or weighting: no retraining."""
+        cfg = dataclasses.asdict(self.cfg)
+        cfg.update(config)
+        cfg["composer"] = composer or cfg["composer"]
+        steps = cfg.pop("steps")
+        return MSGPolicy(self.skills, cfg.pop("composer"), weighting or self.weighting,
+                         steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed, **cfg)
+
+    def reset(self) -> None:
+        self.generator.manual_seed(self.seed)
+        for single in self._single:
+            if single is not None:
+                single.generator = self.generator
+
+    @torch.no_grad()
+    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
+        B, T = ee_pose.shape[0], self.skills[0][0].cfg.horizon
+        poses = ee_pose.new_zeros(B, T, 7)
+        grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
+        diag: dict = {}
+        for k in torch.unique(skill).tolist():
+            k = min(k, len(self.skills) - 1)
+            rows = (skill.clamp(max=len(self.skills) - 1) == k).nonzero().flatten()
+            held = {n: p[rows] for n, p in frames.items()}
+            if self._single[k] is not None:  # one stream: straight through
+                chunk = self._single[k].predict(ee_pose[rows], held, gripper[rows], skill=skill[rows] * 0)
+                poses[rows], grip[rows], prog[rows] = chunk.poses, chunk.gripper, chunk.progress
+                continue
+            streams = []
+            for model in self.skills[k]:
+                frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
+                streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context))
+            out = compose(streams, self.weighting, self.cfg, generator=self.generator)
+            lead = out.state[:, 0]  # (b, T, 8) world
+            poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
+            grip[rows] = binary_gripper(lead[..., 7])
+            prog[rows] = out.progress[:, 0] if out.progress is not None else 0.0
+            diag = {"weights": out.weights, "stream_samples": out.stream_samples[..., :7],
+                    "particles": out.state[..., :7] if self.cfg.particles > 1 else None, "nfe": out.nfe}
+        return Chunk(poses=poses, gripper=grip, progress=prog, diagnostics=diag)

@@ -1,0 +1,69 @@
+"""MSGPolicy: composition of trained streams behind the rollout interface; swap without retraining."""
+
+import pytest
+import torch
+
+import msgbench.geometry as g
+from msgbench.compose.policy import MSGPolicy
+from msgbench.policy.network import NetConfig
+from msgbench.policy.priors import PriorConfig
+from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import build_stream
+from tests.test_policy_parts import synthetic_samples
+
+DT = torch.float64
+CFG = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), var_bins=4)
+
+
+def _stream(frame, skill, cfg=CFG, seed=0):
+    torch.manual_seed(seed)
+    samples, *_ = synthetic_samples(n=32, T=cfg.horizon)
+    return build_stream(samples, cfg, frame=frame, skill=skill, task="toy")
+
+
+def _frames():
+    cube = g.make_pose(torch.tensor([[0.1, 0.05, 0.02]], dtype=DT), g.quat_exp(torch.tensor([[0.0, 0.0, 0.7]], dtype=DT)))
+    goal = g.make_pose(torch.tensor([[-0.1, 0.1, 0.2]], dtype=DT), g.identity_pose(1, dtype=DT)[:, 3:])
+    ee = g.make_pose(torch.tensor([[0.0, 0.0, 0.3]], dtype=DT), torch.tensor([[0.0, 1.0, 0.0, 0.0]], dtype=DT))
+    return ee, {"EE": ee.clone(), "cube": cube, "goal": goal}
+
+
+def test_every_composer_predicts_a_valid_chunk_from_the_same_streams():
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)], [_stream("cube", 1, seed=2), _stream("goal", 1, seed=3)]]
+    ee, frames = _frames()
+    base = MSGPolicy(skills, "ensemble", "exponential")
+    for composer, weighting in [("ensemble", "exponential"), ("flow", "linear"), ("mcmc", "logvar_2d"),
+                                ("flow", "particle_2d"), ("mcmc_matched_steps", "constant")]:
+        policy = base.with_composition(composer, weighting, particles=4 if "particle" in weighting else 1)
+        assert all(a is b for sa, sb in zip(policy.skills, skills) for a, b in zip(sa, sb))  # no retraining
+        for k in (0, 1):
+            chunk = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
+            assert chunk.poses.shape == (1, 16, 7) and torch.isfinite(chunk.poses).all()
+            assert torch.allclose(chunk.poses[..., 3:].norm(dim=-1), torch.ones(1, 16, dtype=DT), atol=1e-6)
+            assert set(chunk.gripper.unique().tolist()) <= {-1.0, 1.0}
+            w = chunk.diagnostics["weights"]
+            assert torch.allclose(w.sum(-2), torch.ones_like(w.sum(-2)), atol=1e-6)  # normalised per dim
+
+
+def test_reset_makes_predictions_reproducible_and_composer_changes_the_output():
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
+    ee, frames = _frames()
+    policy = MSGPolicy(skills, "flow", "exponential", seed=3)
+    a = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
+    policy.reset()
+    b = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
+    assert torch.equal(a, b)
+    c = policy.with_composition("ensemble").predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
+    assert not torch.allclose(a, c)
+
+
+def test_streams_from_other_skills_or_priors_are_rejected():
+    with pytest.raises(ValueError, match="belongs to skill 1, not to skill 0"):
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 1)]])
+    other = StreamConfig(net=CFG.net, var_bins=4, prior=PriorConfig("pose", pos_std=0.1))
+    with pytest.raises(ValueError, match="different priors or prior scales"):
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 0, cfg=other)]])
+    with pytest.raises(ValueError, match="unknown composer"):
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], composer="product")
+    with pytest.raises(ValueError, match="unknown"):
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], weighting="cosine")
