@@ -65,7 +65,7 @@ class ComposeConfig:
     particles: int = 1
     sample_matching: bool = True
     mcmc_steps: int = 3
-    eta: float = 0.1
+    eta: float = 0.01
     data_scale: tuple[float, float, float] | None = None
     final_heads: bool = True
     keep_states: bool = False
