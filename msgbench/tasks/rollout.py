@@ -155,7 +155,7 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
         done = p >= config.switch_threshold
         if config.skill_timeouts is not None:
             budget = torch.as_tensor([config.skill_timeouts[int(k)] for k in skill])
-            fired = (skill_clock >= budget) & ~done
+            fired = (skill_clock >= budget) & ~done & (skill < last)  # the last skill ends with the episode
             timeouts.extend(int(k) for k in skill[fired])
             done |= fired
         advance = done & (skill < last)
