@@ -67,3 +67,27 @@ def test_streams_from_other_skills_or_priors_are_rejected():
         MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], composer="product")
     with pytest.raises(ValueError, match="unknown"):
         MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], weighting="cosine")
+
+
+def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode():
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
+    ee, frames = _frames()
+    starts = g.make_pose(torch.randn(5, 3, dtype=DT, generator=torch.Generator().manual_seed(0)) * 0.05
+                         + torch.tensor([0.0, 0.0, 0.3], dtype=DT), ee[:, 3:].expand(5, 4))
+    policy = MSGPolicy(skills, "flow", "particle_2d", particles=6, start_poses=starts, seed=1)
+    first = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+    parts = first.diagnostics["particles"]  # (B, K, T, 7) composed world chunks
+    assert parts.shape == (1, 6, 16, 7)
+    carried = policy.virtual.clone()
+    assert torch.allclose(carried[:, 1:], parts[:, 1:, 8])  # element T_a of each particle's chunk
+    assert torch.equal(first.poses, parts[:, 0])  # the lead particle is executed
+    lead_pose = policy._virtual_poses(ee)  # what the next call conditions on
+    assert torch.equal(lead_pose[:, 0], ee)  # the lead: the true pose
+    assert torch.equal(lead_pose[:, 1:], carried[:, 1:])  # the others: their carried virtual poses
+    policy.reset()
+    assert policy.virtual is None
+    again = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+    assert torch.equal(again.poses, first.poses)  # a new episode redraws the same population
+    no_starts = MSGPolicy(skills, "flow", "particle_2d", particles=6, seed=1)
+    other = no_starts.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+    assert not torch.allclose(other.diagnostics["particles"][:, 1:], parts[:, 1:])  # starts matter

@@ -10,6 +10,7 @@ import dataclasses
 
 import torch
 
+import msgbench.geometry as g
 from msgbench.compose.composers import ComposeConfig, compose
 from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
@@ -45,20 +46,29 @@ class MSGPolicy:
         config: further ComposeConfig fields (steps, particles, mcmc_steps, eta, ...).
         normalise_weights: False gives the plain score sum (the true product) under MCMC.
         seed: seeds every draw at each reset, so episodes are reproducible.
+        start_poses: (N, 7) world EE start poses of the training demos, from which the
+            particle population's virtual poses are drawn at each reset (K > 1).
+        exec_horizon: T_a; each particle's virtual pose for the next call is its own
+            composed chunk's element at index T_a.
 
     A skill with one stream passes it straight through. The executed chunk is the lead
-    particle's (particle 0). All K particles are conditioned on the true EE pose here.
+    particle's (particle 0), conditioned on the true EE pose; with K > 1 the others are
+    conditioned on their virtual poses, kept across calls and skill transitions and
+    re-drawn only at reset (a new episode).
     """
 
     def __init__(self, skills: list[list[StreamModel]], composer: str = "ensemble",
                  weighting: str = "exponential", *, steps: int = 10, normalise_weights: bool = True,
-                 seed: int = 0, **config):
+                 seed: int = 0, start_poses: torch.Tensor | None = None, exec_horizon: int = 8,
+                 **config):
         for k, streams in enumerate(skills):
             check_skill_streams(k, streams)
         self.skills = skills
         self.cfg = ComposeConfig(composer=composer, steps=steps, **config)
         self.weighting = make_weighting(weighting, normalise=normalise_weights)
         self.seed = seed
+        self.start_poses, self.exec_horizon = start_poses, exec_horizon
+        self.virtual: torch.Tensor | None = None  # (B, K, 7) world virtual EE poses
         self.generator = torch.Generator()
         self._single = [SingleStreamPolicy([s[0]], steps=steps) if len(s) == 1 else None for s in skills]
         self.reset()
@@ -70,10 +80,12 @@ class MSGPolicy:
         cfg["composer"] = composer or cfg["composer"]
         steps = cfg.pop("steps")
         return MSGPolicy(self.skills, cfg.pop("composer"), weighting or self.weighting,
-                         steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed, **cfg)
+                         steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed,
+                         start_poses=self.start_poses, exec_horizon=self.exec_horizon, **cfg)
 
     def reset(self) -> None:
         self.generator.manual_seed(self.seed)
+        self.virtual = None
         for single in self._single:
             if single is not None:
                 single.generator = self.generator
@@ -92,11 +104,22 @@ class MSGPolicy:
                 chunk = self._single[k].predict(ee_pose[rows], held, gripper[rows], skill=skill[rows] * 0)
                 poses[rows], grip[rows], prog[rows] = chunk.poses, chunk.gripper, chunk.progress
                 continue
+            virtual = self._virtual_poses(ee_pose)[rows] if self.cfg.particles > 1 else None
             streams = []
             for model in self.skills[k]:
                 frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
-                streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context))
+                cond = None
+                if virtual is not None:  # per-particle conditions; the lead keeps the true pose
+                    local_v = g.to_local(virtual, frame[:, None])
+                    Kp = local_v.shape[1]
+                    grip_k = gripper[rows][:, None].expand(-1, Kp).reshape(-1)
+                    ctx_k = None if context is None else context[:, None].expand(-1, Kp, -1, -1).flatten(0, 1)
+                    cond = model.condition(local_v.flatten(0, 1), grip_k, ctx_k).reshape(len(rows), Kp, -1)
+                streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond))
             out = compose(streams, self.weighting, self.cfg, generator=self.generator)
+            if virtual is not None:
+                idx = min(self.exec_horizon, out.state.shape[2] - 1)
+                self.virtual[rows] = out.state[:, :, idx, :7]
             lead = out.state[:, 0]  # (b, T, 8) world
             poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
             grip[rows] = binary_gripper(lead[..., 7])
@@ -104,3 +127,16 @@ class MSGPolicy:
             diag = {"weights": out.weights, "stream_samples": out.stream_samples[..., :7],
                     "particles": out.state[..., :7] if self.cfg.particles > 1 else None, "nfe": out.nfe}
         return Chunk(poses=poses, gripper=grip, progress=prog, diagnostics=diag)
+
+    def _virtual_poses(self, ee_pose: torch.Tensor) -> torch.Tensor:
+        """(B, K, 7): particle 0 is the true EE pose; the others carry their virtual poses,
+        drawn from the demos' start poses at the first call of an episode."""
+        B, K = ee_pose.shape[0], self.cfg.particles
+        if self.virtual is None or self.virtual.shape[:2] != (B, K):
+            if self.start_poses is not None:
+                idx = torch.randint(len(self.start_poses), (B, K), generator=self.generator)
+                self.virtual = self.start_poses.to(ee_pose.dtype)[idx]
+            else:
+                self.virtual = ee_pose[:, None].expand(B, K, 7).clone()
+        self.virtual[:, 0] = ee_pose
+        return self.virtual
