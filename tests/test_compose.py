@@ -380,3 +380,48 @@ def test_stream_model_adaptor_matches_its_own_sampler():
             assert out.state.shape == (B, 4, 4, 8) and bool(torch.isfinite(out.state).all())
             assert out.progress.shape == (B, 4, 4)
             assert torch.allclose(out.weights.sum(-2), torch.ones_like(out.weights.sum(-2)))
+
+
+def mixture_field(means, variances, weights):
+    """Exact FM field, per dimension, of a Gaussian mixture from prior N(0, 1):
+    the responsibility-weighted mix of each component's Gaussian field."""
+    comps = [(torch.as_tensor(m, dtype=D), torch.as_tensor(s, dtype=D), float(w))
+             for m, s, w in zip(means, variances, weights)]
+
+    def field(z, t):
+        x = torch.cat([z[..., :3], g.quat_log(z[..., 3:7]), z[..., 7:]], dim=-1)
+        logits, vs = [], []
+        for m, s, w in comps:
+            var = (1 - t) ** 2 + t**2 * s
+            logits.append(math.log(w) - 0.5 * ((x - t * m) ** 2 / var + torch.log(var)))
+            vs.append(m + (t * s - (1 - t)) * (x - t * m) / var)
+        r = torch.softmax(torch.stack(logits), dim=0)
+        return FieldOut((r * torch.stack(vs)).sum(0), None, None)
+
+    return field
+
+
+def test_flow_composition_finds_a_common_mode_where_the_ensemble_does_not():
+    # The paper's Fig. 4 toy, on the x axis: stream A is bimodal at +-1, stream B unimodal at 0.8.
+    mA = torch.zeros(7, dtype=D)
+    mA[0] = 1.0
+    bimodal = mixture_field([mA, -mA], [torch.full((7,), 0.01, dtype=D)] * 2, [0.5, 0.5])
+    mB = torch.zeros(7, dtype=D)
+    mB[0] = 0.8
+    unimodal = gaussian_field(mB, torch.full((7,), 0.09, dtype=D), 1.0)
+    streams = [FrameStream(bimodal, ident(), prior(), name="bimodal"),
+               FrameStream(unimodal, ident(), prior(), name="unimodal")]
+    cfgs = {"ensemble": ComposeConfig("ensemble", steps=100, particles=2000, final_heads=False),
+            "flow": ComposeConfig("flow", steps=100, particles=2000, final_heads=False),
+            "mcmc": ComposeConfig("mcmc", steps=50, particles=2000, mcmc_steps=5, eta=0.5, data_scale=(0.1, 1.0, 1.0),
+                                  final_heads=False)}
+    w = torch.tensor([0.5, 0.5], dtype=D)
+    out = {c: compose(streams, w, cfg, generator=gen(0)).state[0, :, 0, 0] for c, cfg in cfgs.items()}
+    near = {c: float(((x - 0.9).abs() < 0.3).double().mean()) for c, x in out.items()}
+    # measured: ensemble 0.44, flow 0.66, mcmc 0.89 (c = 0.1 keeps h x precision small
+    # near t = 1, where A's modes have precision 100: the corrector is stable)
+    # the ensemble sends the z0 < 0 half to -1 in A, averages it with B, and lands between the modes
+    assert near["ensemble"] < 0.6
+    # flow composition pulls samples to the shared mode (+1 of A, 0.8 of B); MCMC reinforces it
+    assert near["flow"] > near["ensemble"] + 0.1
+    assert near["mcmc"] > near["flow"]
