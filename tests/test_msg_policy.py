@@ -41,8 +41,12 @@ def test_every_composer_predicts_a_valid_chunk_from_the_same_streams():
             assert chunk.poses.shape == (1, 16, 7) and torch.isfinite(chunk.poses).all()
             assert torch.allclose(chunk.poses[..., 3:].norm(dim=-1), torch.ones(1, 16, dtype=DT), atol=1e-6)
             assert set(chunk.gripper.unique().tolist()) <= {-1.0, 1.0}
-            w = chunk.diagnostics["weights"]
-            assert torch.allclose(w.sum(-2), torch.ones_like(w.sum(-2)), atol=1e-6)  # normalised per dim
+            d = chunk.diagnostics
+            assert d["weights"].shape == (1, 2, 7) and d["stream_samples"].shape == (1, 2, 16, 7)
+            w = d["weights_chunk"]
+            assert torch.allclose(w.sum(1), torch.ones_like(w.sum(1)), atol=1e-6)  # normalised per dim
+            if policy.cfg.particles > 1:
+                assert d["particles"].shape == (1, 2, 4, 16, 7)
 
 
 def test_reset_makes_predictions_reproducible_and_composer_changes_the_output():
@@ -76,7 +80,7 @@ def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode()
                          + torch.tensor([0.0, 0.0, 0.3], dtype=DT), ee[:, 3:].expand(5, 4))
     policy = MSGPolicy(skills, "flow", "particle_2d", particles=6, start_poses=starts, seed=1)
     first = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
-    parts = first.diagnostics["particles"]  # (B, K, T, 7) composed world chunks
+    parts = first.diagnostics["composed_particles"]  # (B, K, T, 7) composed world chunks
     assert parts.shape == (1, 6, 16, 7)
     carried = policy.virtual.clone()
     assert torch.allclose(carried[:, 1:], parts[:, 1:, 8])  # element T_a of each particle's chunk
@@ -90,4 +94,23 @@ def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode()
     assert torch.equal(again.poses, first.poses)  # a new episode redraws the same population
     no_starts = MSGPolicy(skills, "flow", "particle_2d", particles=6, seed=1)
     other = no_starts.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
-    assert not torch.allclose(other.diagnostics["particles"][:, 1:], parts[:, 1:])  # starts matter
+    assert not torch.allclose(other.diagnostics["composed_particles"][:, 1:], parts[:, 1:])  # starts matter
+
+
+def test_policy_bundle_round_trip_is_bit_identical(tmp_path):
+    from msgbench.compose.bundle import load_policy, save_policy
+    from msgbench.policy.checkpoint import CheckpointError
+
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)], [_stream("cube", 1, seed=2)]]
+    ee, frames = _frames()
+    starts = ee.expand(3, 7).clone()
+    policy = MSGPolicy(skills, "mcmc", "logvar_2d", particles=3, start_poses=starts, seed=4, mcmc_steps=2)
+    back = load_policy(save_policy(policy, tmp_path / "bundle"))
+    assert back.cfg == policy.cfg and back.weighting.name == "logvar_2d"
+    for k in (0, 1):
+        a = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
+        b = back.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
+        assert torch.equal(a.poses, b.poses) and torch.equal(a.progress, b.progress)
+    (tmp_path / "bundle" / "policy.json").write_text("{")
+    with pytest.raises(CheckpointError, match="policy.json: cannot be read"):
+        load_policy(tmp_path / "bundle")

@@ -124,9 +124,36 @@ class MSGPolicy:
             poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
             grip[rows] = binary_gripper(lead[..., 7])
             prog[rows] = out.progress[:, 0] if out.progress is not None else 0.0
-            diag = {"weights": out.weights, "stream_samples": out.stream_samples[..., :7],
-                    "particles": out.state[..., :7] if self.cfg.particles > 1 else None, "nfe": out.nfe}
+            diag = self._diagnostics(out, B, rows, diag)
         return Chunk(poses=poses, gripper=grip, progress=prog, diagnostics=diag)
+
+    def _diagnostics(self, out, B: int, rows: torch.Tensor, diag: dict) -> dict:
+        """DESIGN.md's layout: weights (B, F, 7) at the last executed element of the lead
+        particle, over [x, y, z, rx, ry, rz, gripper]; each stream's own world sample
+        (B, F, T_p, 7); particles (B, F, K, T_p, 7) per stream when K > 1; and the full
+        per-element weights (B, F, T_p, 7)."""
+        b = len(rows)
+        idx = min(self.exec_horizon, out.stream_samples.shape[2]) - 1
+        w = out.weights[:, 0].permute(0, 2, 1, 3)  # (b, F, T, 7)
+        new = {
+            "weights": w[:, :, idx], "weights_chunk": w,
+            "stream_samples": out.stream_samples[:, 0, ..., :7].permute(0, 2, 1, 3),
+            "particles": out.stream_samples[..., :7].permute(0, 3, 1, 2, 4) if self.cfg.particles > 1 else None,
+            "composed_particles": out.state[..., :7] if self.cfg.particles > 1 else None,
+            "nfe": out.nfe,
+        }
+        if b == B:
+            return new
+        for key, value in new.items():  # envs of several skills in one batch: fill their rows
+            if isinstance(value, torch.Tensor):
+                full = diag.get(key)
+                if full is None or full.shape[1:] != value.shape[1:]:
+                    full = value.new_full((B, *value.shape[1:]), float("nan"))
+                full[rows] = value
+                diag[key] = full
+            else:
+                diag[key] = value
+        return diag
 
     def _virtual_poses(self, ee_pose: torch.Tensor) -> torch.Tensor:
         """(B, K, 7): particle 0 is the true EE pose; the others carry their virtual poses,

@@ -1,0 +1,78 @@
+"""An MSGPolicy saved as one folder and loaded with one call: each stream's checkpoint plus
+``policy.json`` (composer, weighting, compose options, seed) and the particle start poses."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from msgbench.compose.policy import MSGPolicy
+from msgbench.policy.checkpoint import CheckpointError, load_stream, save_stream
+
+BUNDLE_VERSION = 1
+
+
+def save_policy(policy: MSGPolicy, path: Path) -> Path:
+    """Write ``policy`` to the folder ``path`` (replaced atomically)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    if policy.weighting.name == "fixed":
+        raise ValueError("fixed-weight policies are not saved as bundles; save the weights yourself")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        files = []
+        for k, streams in enumerate(policy.skills):
+            files.append([save_stream(s, tmp / f"skill{k}-{i}.safetensors").name for i, s in enumerate(streams)])
+        if policy.start_poses is not None:
+            save_file({"start_poses": policy.start_poses.contiguous()}, str(tmp / "start_poses.safetensors"))
+        cfg = dataclasses.asdict(policy.cfg)
+        meta = dict(version=BUNDLE_VERSION, streams=files, weighting=policy.weighting.name,
+                    normalise_weights=policy.weighting.normalise, seed=policy.seed,
+                    exec_horizon=policy.exec_horizon, compose=cfg)
+        (tmp / "policy.json").write_text(json.dumps(meta, indent=2))
+        if path.exists():
+            shutil.rmtree(path)
+        os.rename(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def load_policy(path: Path) -> MSGPolicy:
+    """Load a folder written by :func:`save_policy`.
+
+    Raises:
+        CheckpointError: a missing or unreadable ``policy.json``, another bundle version, or a
+            bad stream checkpoint (named).
+    """
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    meta_file = path / "policy.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{meta_file}: cannot be read as a policy bundle ({e})") from e
+    if meta.get("version") != BUNDLE_VERSION:
+        raise CheckpointError(f"{meta_file}: bundle version {meta.get('version')}, this msgbench reads "
+                              f"{BUNDLE_VERSION}")
+    skills = [[load_stream(path / f) for f in files] for files in meta["streams"]]
+    starts = None
+    if (path / "start_poses.safetensors").exists():
+        starts = load_file(str(path / "start_poses.safetensors"))["start_poses"]
+    cfg = dict(meta["compose"])
+    composer, steps = cfg.pop("composer"), cfg.pop("steps")
+    if cfg.get("data_scale") is not None:
+        cfg["data_scale"] = tuple(cfg["data_scale"])
+    return MSGPolicy(skills, composer, meta["weighting"], steps=steps, normalise_weights=meta["normalise_weights"],
+                     seed=meta["seed"], start_poses=starts, exec_horizon=meta["exec_horizon"], **cfg)
+
+
+__all__ = ["load_policy", "save_policy"]
