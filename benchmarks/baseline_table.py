@@ -42,7 +42,8 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--train-steps", type=int, default=TrainConfig().steps)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="training seed (the demos are seeds 0..N-1)")
+    parser.add_argument("--particles", type=int, default=16, help="K for particle weightings")
     parser.add_argument("--out", type=Path, default=Path("results/benchmarks/baseline_table.jsonl"))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -74,7 +75,11 @@ def main() -> None:
             if base.startswith("msg:"):
                 _, composer, weighting = base.split(":")
                 skills = [[stream(c) for c in skill] for skill in msg_streams(spec)]
-                policy = MSGPolicy(skills, composer, weighting, seed=args.seed)
+                extra = {}
+                if weighting.startswith("particle"):  # K particles from the demos' EE start poses
+                    starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
+                    extra = dict(particles=args.particles, start_poses=starts)
+                policy = MSGPolicy(skills, composer, weighting, seed=args.seed, **extra)
             else:
                 policy = SingleStreamPolicy([stream(c) for c in baseline_streams(spec, base)], seed=args.seed)
             wins, t_eval = 0, time.perf_counter()
@@ -82,7 +87,7 @@ def main() -> None:
                 ep = run_episode(spec, env, policy, EVAL_SEED_START + i, RolloutConfig(skill_timeouts=timeouts))
                 wins += ep.success
             lo, hi = wilson_interval(wins, args.episodes)
-            row = dict(task=task, baseline=base, demos=args.demos, episodes=args.episodes,
+            row = dict(task=task, baseline=base, seed=args.seed, demos=args.demos, episodes=args.episodes,
                        train_steps=args.train_steps, success=wins / args.episodes, successes=wins,
                        ci95=[lo, hi], train_seconds=train_s, eval_seconds=time.perf_counter() - t_eval,
                        total_seconds=time.perf_counter() - t0)

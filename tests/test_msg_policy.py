@@ -114,3 +114,31 @@ def test_policy_bundle_round_trip_is_bit_identical(tmp_path):
     (tmp_path / "bundle" / "policy.json").write_text("{")
     with pytest.raises(CheckpointError, match="policy.json: cannot be read"):
         load_policy(tmp_path / "bundle")
+
+
+@pytest.mark.parametrize("kind", ["mlp", "unet"])
+def test_batched_particle_evaluation_matches_a_loop(kind):
+    # One batched network pass over K particles (with per-particle virtual-pose conditions)
+    # equals evaluating each particle on its own, to 1e-5.
+    from msgbench.compose.streams import from_stream_model
+    from msgbench.policy.single import stream_inputs
+
+    cfg = StreamConfig(net=NetConfig(kind=kind, down_dims=(16, 32), hidden=64, layers=2), var_bins=4)
+    model = _stream("cube", 0, cfg=cfg).eval()
+    ee, frames = _frames()
+    frame, ee_local, _ = stream_inputs(model, ee, frames)
+    K = 5
+    gen = torch.Generator().manual_seed(0)
+    virtual = g.to_local(ee[:, None].expand(1, K, 7) + torch.cat([0.02 * torch.randn(1, K, 3, generator=gen, dtype=DT),
+                                                                  torch.zeros(1, K, 4, dtype=DT)], -1), frame[:, None])
+    cond = model.condition(virtual[0], torch.ones(K, dtype=DT))[None]
+    stream = from_stream_model(model, frame, ee_local, torch.ones(1, dtype=DT), cond=cond)
+    z = stream.sample_prior_world(K, gen)
+    with torch.no_grad():
+        batched = stream.evaluate(z, torch.tensor(0.4, dtype=DT))
+        for k in range(K):
+            one = from_stream_model(model, frame, ee_local, torch.ones(1, dtype=DT), cond=cond[:, k:k + 1])
+            single = one.evaluate(z[:, k:k + 1], torch.tensor(0.4, dtype=DT))
+            assert torch.allclose(batched.velocity[:, k:k + 1], single.velocity, atol=1e-5)
+            assert torch.allclose(batched.logvar[:, k:k + 1], single.logvar, atol=1e-5)
+            assert torch.allclose(batched.progress[:, k:k + 1], single.progress, atol=1e-5)
