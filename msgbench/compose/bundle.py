@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
+from msgbench.atomic import atomic_folder
 from msgbench.compose.policy import MSGPolicy
 from msgbench.policy.checkpoint import CheckpointError, load_stream, save_stream
 
@@ -23,9 +21,7 @@ def save_policy(policy: MSGPolicy, path: Path) -> Path:
     path = Path(path)
     if policy.weighting.name == "fixed":
         raise ValueError("fixed-weight policies are not saved as bundles; save the weights yourself")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_folder(path) as tmp:
         files = []
         for k, streams in enumerate(policy.skills):
             files.append([save_stream(s, tmp / f"skill{k}-{i}.safetensors").name for i, s in enumerate(streams)])
@@ -36,12 +32,6 @@ def save_policy(policy: MSGPolicy, path: Path) -> Path:
                     normalise_weights=policy.weighting.normalise, seed=policy.seed,
                     exec_horizon=policy.exec_horizon, compose=cfg)
         (tmp / "policy.json").write_text(json.dumps(meta, indent=2))
-        if path.exists():
-            shutil.rmtree(path)
-        os.rename(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return path
 
 

@@ -13,13 +13,13 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from msgbench.atomic import atomic_folder
 
 FORMAT_VERSION = 1
 H5_NAME = "trajectories.h5"
@@ -199,19 +199,11 @@ def record_demos(spec, n: int, seed: int, out_dir: Path, *, max_tries: int | Non
 
 def write_demo_set(spec, n: int, seed: int, dest: Path, **kwargs) -> dict[str, Any]:
     """Record into a temporary folder beside ``dest``, add the manifest, then rename."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    try:
+    with atomic_folder(dest) as tmp:
         meta = record_demos(spec, n, seed, tmp, **kwargs)
         meta["files"] = {name: _sha256(tmp / name) for name in (H5_NAME, JSON_NAME)}
         meta["format"] = FORMAT_VERSION
         (tmp / MANIFEST_NAME).write_text(json.dumps(meta, indent=2))
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.rename(tmp, dest)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return meta
 
 
