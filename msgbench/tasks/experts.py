@@ -50,3 +50,19 @@ def grasp_pose(
     )
     point = obj.pose.sp.p if center is None else np.asarray(center)
     return sapien_to_tensor(m.agent.build_grasp_pose(approaching, info["closing"], point))
+
+
+def carry_target(m: Motion, obj: str, obj_target: torch.Tensor) -> torch.Tensor:
+    """The TCP target that moves the grasped object ``obj`` from where it is now to
+    ``obj_target`` (1, 7) world: the world correction applied to the commanded TCP."""
+    import msgbench.geometry as g
+
+    delta = g.compose(obj_target, g.inverse(m.pose(obj)))
+    return g.compose(delta, m.target)
+
+
+def raised(pose: torch.Tensor, z: float) -> torch.Tensor:
+    """``pose`` (1, 7) moved by ``z`` metres along world z."""
+    out = pose.clone()
+    out[:, 2] += z
+    return out

@@ -11,7 +11,7 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.tasks.env import actor
-from msgbench.tasks.experts import grasp_pose
+from msgbench.tasks.experts import carry_target, grasp_pose, raised
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
@@ -32,33 +32,21 @@ def expert(m: Motion) -> None:
     back = max(0.05, half_length / 2 + 0.01)
     center = peg[:, :3] - back * g.quat_rotate(peg[:, 3:], X_AXIS)
     grasp = grasp_pose(m, u.peg, center=center[0].numpy())
-    m.move_to(_shift(grasp, z=0.05))
+    m.move_to(raised(grasp, z=0.05))
     m.move_to(grasp, lin_speed=0.006, settle=2)
     m.set_gripper(GRIPPER_CLOSED, steps=8)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so _carry aims true
+    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so carry_target aims true
     # Pre-insert: the peg on the hole axis, its head 1 cm short of the box face.
     goal = world_pose(u.goal_pose)  # peg pose with its head at the hole centre
     pre = g.compose(goal, _along_x(-(half_length + 0.01)))
-    m.move_to(_carry(m, pre), lin_speed=0.01, settle=6)
+    m.move_to(carry_target(m, "peg", pre), lin_speed=0.01, settle=6)
     # Refine: the grasp is compliant, so re-aim from where the peg actually is.
     for _ in range(2):
-        m.move_to(_carry(m, pre), lin_speed=0.004, ang_speed=0.03, settle=6)
+        m.move_to(carry_target(m, "peg", pre), lin_speed=0.004, ang_speed=0.03, settle=6)
     # Insert straight along the hole axis, a little past the goal.
     axis = g.quat_rotate(goal[:, 3:], X_AXIS)[0]
     m.move_by(tuple((axis * (half_length + 0.01 + 0.02)).tolist()), lin_speed=0.005, settle=5)
-
-
-def _carry(m: Motion, peg_target: torch.Tensor) -> torch.Tensor:
-    """The TCP target that moves the grasped peg from where it is now to ``peg_target``."""
-    delta = g.compose(peg_target, g.inverse(m.pose("peg")))  # world correction
-    return g.compose(delta, m.target)
-
-
-def _shift(pose: torch.Tensor, z: float) -> torch.Tensor:
-    out = pose.clone()
-    out[:, 2] += z
-    return out
 
 
 def _along_x(x: float) -> torch.Tensor:

@@ -13,7 +13,7 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.tasks.env import actor
-from msgbench.tasks.experts import grasp_pose
+from msgbench.tasks.experts import carry_target, grasp_pose, raised
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
 from msgbench.tasks.registry import register
 from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
@@ -34,33 +34,21 @@ def expert(m: Motion) -> None:
     grasp = grasp_pose(m, u.charger, approaching=approach.numpy(), center=base[0, :3].numpy())
     # Turn the hand above the receptacle's height, then go straight down, so the fingers
     # cannot sweep into the receptacle on the way.
-    m.move_to(_shift(grasp, z=0.15))
-    m.move_to(_shift(grasp, z=0.02), lin_speed=0.015)
+    m.move_to(raised(grasp, z=0.15))
+    m.move_to(raised(grasp, z=0.02), lin_speed=0.015)
     m.move_to(grasp, lin_speed=0.006, settle=2)
     m.set_gripper(GRIPPER_CLOSED, steps=8)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so _carry aims true
+    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so carry_target aims true
     goal = world_pose(u.goal_pose)  # the charger's pose when plugged in
     # Pre-insert 5 cm out on the slot axis, then 2.5 cm out (prong tips ~1 cm short of the
     # face), re-aiming from the charger's actual pose each time.
-    m.move_to(_carry(m, _out(goal, 0.05)), lin_speed=0.01, settle=8)
+    m.move_to(carry_target(m, "charger", _out(goal, 0.05)), lin_speed=0.01, settle=8)
     for _ in range(2):
-        m.move_to(_carry(m, _out(goal, 0.025)), lin_speed=0.004, ang_speed=0.03, settle=8)
+        m.move_to(carry_target(m, "charger", _out(goal, 0.025)), lin_speed=0.004, ang_speed=0.03, settle=8)
     # Re-aim once more with the prong tips 3 mm short of the face, then push in slowly.
-    m.move_to(_carry(m, _out(goal, 0.019)), lin_speed=0.003, ang_speed=0.02, settle=5)
-    m.move_to(_carry(m, goal), lin_speed=0.0015, ang_speed=0.02, settle=5)
-
-
-def _carry(m: Motion, obj_target: torch.Tensor) -> torch.Tensor:
-    """The TCP target that moves the grasped charger from where it is now to ``obj_target``."""
-    delta = g.compose(obj_target, g.inverse(m.pose("charger")))  # world correction
-    return g.compose(delta, m.target)
-
-
-def _shift(pose: torch.Tensor, z: float) -> torch.Tensor:
-    out = pose.clone()
-    out[:, 2] += z
-    return out
+    m.move_to(carry_target(m, "charger", _out(goal, 0.019)), lin_speed=0.003, ang_speed=0.02, settle=5)
+    m.move_to(carry_target(m, "charger", goal), lin_speed=0.0015, ang_speed=0.02, settle=5)
 
 
 def _out(goal: torch.Tensor, distance: float) -> torch.Tensor:
