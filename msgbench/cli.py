@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 app = typer.Typer(
@@ -150,6 +152,193 @@ def train(
                        + (" (cached)" if cached else ""))
     for choice in choices:
         typer.echo(str(stream_path(demos, choice, cfg, train_cfg)))
+
+
+def _suite_or_exit(arg: str, results, overrides=None):
+    from msgbench.suite.loader import SuiteError
+    from msgbench.suite.resolve import find_suite
+
+    try:
+        return find_suite(arg, results, overrides)
+    except SuiteError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _csv(values: list[str] | None) -> list[str] | None:
+    if not values:
+        return None
+    return [v for item in values for v in item.split(",") if v]
+
+
+RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites' results")
+
+
+@app.command()
+def validate(
+    suite: str = typer.Argument(..., help="suite file (suites/*.yaml) or suite name"),
+    json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes"}'),
+    results: Path = RESULTS_OPTION,
+) -> None:
+    """Check a suite without running it: print its cell count and the work still to do.
+
+    streams_to_train counts the distinct streams not yet in the cache; episodes counts
+    the episodes of the cells not yet done. Exits 2 with the file, line and field of
+    the first problems if the suite is malformed.
+    """
+    import json
+
+    from msgbench.run.status import work_left
+
+    s = _suite_or_exit(suite, results)
+    work = work_left(s, results / s.name)
+    if json_out:
+        typer.echo(json.dumps({k: work[k] for k in ("cells", "streams_to_train", "episodes")}))
+        return
+    typer.echo(f"suite {s.name}: {work['cells']} cells ({len(s.tasks)} tasks x {len(s.demos)} demo counts x "
+               f"{len(s.seeds)} seeds x {len(s.methods)} methods)")
+    typer.echo(f"  streams: {work['streams']} distinct, {work['streams_to_train']} to train "
+               f"({work['streams'] - work['streams_to_train']} cached)")
+    typer.echo(f"  episodes: {work['episodes']} to run ({work['cells_done']} cells already done)")
+
+
+@app.command()
+def run(
+    suite: str = typer.Argument(..., help="suite file, e.g. suites/smoke.yaml"),
+    workers: int = typer.Option(None, "--workers", min=1, help="local Ray workers (default: one per core)"),
+    address: str = typer.Option(None, "--address", help="join this Ray cluster (host:port) instead of a local one"),
+    tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
+    seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
+    episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
+    results: Path = RESULTS_OPTION,
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show the live progress display"),
+) -> None:
+    """Run a suite: record demos, train each stream once, evaluate every method, on Ray.
+
+    Artefacts are cached by content key and written atomically, so a rerun (after Ctrl-C,
+    a crash or kill -9) resumes and redoes nothing that finished. Failed tasks are
+    retried, then recorded with their traceback, and the suite goes on. Results go to
+    results/<suite>/; then `msgbench report <suite>` writes the tables and plots.
+    """
+    from rich.console import Console
+
+    from msgbench.run.runner import run_plan
+    from msgbench.run.status import print_status
+    from msgbench.suite.plan import make_plan
+
+    overrides: dict = {}
+    if tasks:
+        overrides["tasks"] = _csv(tasks)
+    if seeds:
+        try:
+            overrides["seeds"] = [int(v) for v in _csv(seeds)]
+        except ValueError:
+            typer.echo(f"error: --seeds takes integers, got {seeds}", err=True)
+            raise typer.Exit(2) from None
+    if episodes:
+        overrides["eval"] = {"episodes": episodes}
+    s = _suite_or_exit(suite, results, overrides)
+    console = Console()
+    plan = make_plan(s)
+    try:
+        summary = run_plan(plan, results / s.name, workers=workers, address=address, console=console,
+                           progress=progress)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/yellow]: finished artefacts are kept; rerun the same "
+                      "command to resume")
+        raise typer.Exit(130) from None
+    print_status(plan, results / s.name, console)
+    console.print(f"{summary.done} cells run, {summary.skipped} already done, {summary.failed} failed, "
+                  f"in {summary.seconds:.0f} s ({summary.workers} workers x {summary.threads} torch threads)")
+    console.print(f"next: msgbench report {s.name}")
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+@app.command()
+def status(
+    suite: str = typer.Argument(..., help="suite file or name"),
+    results: Path = RESULTS_OPTION,
+) -> None:
+    """Progress of a suite, read from its results files alone (no Ray, no simulator)."""
+    from rich.console import Console
+
+    from msgbench.run.status import print_status
+    from msgbench.suite.plan import make_plan
+
+    s = _suite_or_exit(suite, results)
+    print_status(make_plan(s), results / s.name, Console())
+
+
+@app.command()
+def report(
+    suite: str = typer.Argument(None, help="suite name or file; default: every suite under --results"),
+    results: Path = RESULTS_OPTION,
+    out: Path = typer.Option("reports", "--out", help="folder for <suite>.md and <suite>.html"),
+) -> None:
+    """Write reports/<suite>.md and a self-contained .html: the paper's tables and plots.
+
+    Success rates with 95% intervals, mean +- std over seeds, composer x weighting,
+    ablation deltas and data scaling. Works on a partial run; missing and failed cells
+    are marked.
+    """
+    from msgbench.report.build import write_report
+
+    names = [suite] if suite else sorted(p.parent.name for p in results.glob("*/suite.json"))
+    if not names:
+        typer.echo(f"error: no suite results under {results}/; run `msgbench run SUITE` first", err=True)
+        raise typer.Exit(2)
+    for name in names:
+        s = _suite_or_exit(name, results)
+        md, html = write_report(s, results / s.name, out)
+        typer.echo(f"{md}\n{html}")
+
+
+@list_app.command("methods")
+def list_methods() -> None:
+    """Baselines, composers and weightings, and the method options of suites."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from msgbench.compose.composers import COMPOSERS
+    from msgbench.compose.weights import WEIGHTINGS
+    from msgbench.policy.baselines import BASELINES
+    from msgbench.suite.schema import Method
+
+    table = Table(title="msgbench methods")
+    table.add_column("kind")
+    table.add_column("values", overflow="fold")
+    table.add_row("baseline", ", ".join(BASELINES))
+    table.add_row("composer", ", ".join(COMPOSERS))
+    table.add_row("weighting", ", ".join(WEIGHTINGS))
+    opts = [f"{k} (default {f.default})" for k, f in Method.model_fields.items()
+            if k not in ("name", "baseline", "composer", "weighting")]
+    table.add_row("options", "; ".join(opts))
+    table.add_row("shorthand", "object_frame, msg:flow:exponential, or grid: {composer: [...], weighting: [...]}")
+    Console().print(table)
+
+
+@list_app.command("suites")
+def list_suites() -> None:
+    """The suites in suites/, with their cell counts."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from msgbench.suite.loader import SuiteError, load_suite
+    from msgbench.suite.plan import make_plan
+    from msgbench.suite.resolve import suite_files
+
+    table = Table(title="msgbench suites")
+    for col in ("file", "name", "cells", "episodes", "description"):
+        table.add_column(col, overflow="fold")
+    for path in suite_files():
+        try:
+            s = load_suite(path)
+            plan = make_plan(s)
+            table.add_row(str(path), s.name, str(len(plan.cells)), str(plan.episodes), s.description)
+        except SuiteError as e:
+            table.add_row(str(path), "?", "-", "-", f"[red]invalid[/red]: {e}")
+    Console().print(table)
 
 
 @app.command()

@@ -20,19 +20,24 @@ from msgbench.policy.stream import StreamConfig, StreamModel
 from msgbench.policy.train import TrainConfig, train_stream
 
 
-def stream_key(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig) -> str:
-    payload = dict(format=FORMAT_VERSION, demos=demos.key, task=demos.task, skill=choice.skill,
+def stream_key(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: StreamConfig,
+               train: TrainConfig) -> str:
+    """The content key; ``demos`` is a DemoSet or its (task, key), so that a planner can
+    compute keys before the demos exist."""
+    task, demo_key = (demos.task, demos.key) if isinstance(demos, DemoSet) else demos
+    payload = dict(format=FORMAT_VERSION, demos=demo_key, task=task, skill=choice.skill,
                    frame=choice.frame, context=list(choice.context), config=cfg.to_dict(),
                    train=train.to_dict())
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def stream_path(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig,
-                root: Path | None = None) -> Path:
+def stream_path(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: StreamConfig,
+                train: TrainConfig, root: Path | None = None) -> Path:
     cfg = dataclasses.replace(cfg, context=tuple(choice.context))  # the choice decides the context
     safe_frame = choice.frame.replace(":", "-")
     key = stream_key(demos, choice, cfg, train)
-    return (root or cache_root()) / "streams" / demos.task / f"s{choice.skill}-{safe_frame}-{key}.safetensors"
+    task = demos.task if isinstance(demos, DemoSet) else demos[0]
+    return (root or cache_root()) / "streams" / task / f"s{choice.skill}-{safe_frame}-{key}.safetensors"
 
 
 def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig, *,

@@ -1,0 +1,53 @@
+"""Artefacts as bytes: what a worker returns and what the driver writes.
+
+No shared filesystem is assumed between the driver and its workers: a worker returns
+its artefact (a demo folder, a checkpoint, a cell's traces) as bytes; the driver writes
+it under its cache or results, atomically. Workers keep a node-local copy of the
+inputs they were sent, under a content key, so a node unpacks each artefact once.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from msgbench.atomic import atomic_folder
+
+Files = dict[str, bytes]  # relative path -> contents
+
+
+def pack_folder(path: Path) -> Files:
+    path = Path(path)
+    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
+
+
+def write_folder(files: Files, dest: Path) -> Path:
+    """Write ``files`` as the folder ``dest``, atomically (a reader never sees half of it)."""
+    with atomic_folder(dest) as tmp:
+        for name, blob in files.items():
+            target = tmp / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(blob)
+    return Path(dest)
+
+
+def write_file(blob: bytes, dest: Path) -> Path:
+    """Write one file atomically: a temporary name beside it, then a rename."""
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.tmp-", dir=dest.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, dest)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dest
+
+
+def node_cache() -> Path:
+    """A worker's node-local cache root (``MSGBENCH_NODE_CACHE``, or a folder in the temp dir)."""
+    default = Path(tempfile.gettempdir()) / f"msgbench-node-cache-{os.getuid()}"
+    return Path(os.environ.get("MSGBENCH_NODE_CACHE", default))

@@ -1,0 +1,108 @@
+"""The results folder of a suite, and what is read back from it.
+
+    results/<suite>/suite.json             the validated suite of the last run
+    results/<suite>/events.jsonl           what each run did: demos recorded, streams trained, cells
+    results/<suite>/cells/<key>/spec.json  the cell's options
+                           metrics.json    written last: its presence marks the cell done
+                           episodes.parquet  per episode: seed, success, steps, wall time
+                           traces/*.rrd    Rerun recordings, where the suite asks for them
+                           failed.json     instead of metrics, for a cell that failed
+    results/<suite>/table.parquet          one row per cell
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from msgbench.report.stats import wilson_interval
+from msgbench.run.artefacts import write_folder
+from msgbench.suite.plan import Cell, Plan
+
+DONE, FAILED, MISSING = "done", "failed", "missing"
+
+
+def cell_dir(suite_dir: Path, key: str) -> Path:
+    return Path(suite_dir) / "cells" / key
+
+
+def cell_status(suite_dir: Path, key: str) -> str:
+    d = cell_dir(suite_dir, key)
+    if (d / "metrics.json").is_file():
+        return DONE
+    return FAILED if (d / "failed.json").is_file() else MISSING
+
+
+def metrics(cell: Cell, rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    wins, n = sum(r["success"] for r in rows), len(rows)
+    lo, hi = wilson_interval(wins, n)
+    return dict(cell.describe(), status=DONE, episodes=n, successes=wins, success=wins / n if n else 0.0,
+                ci95=[lo, hi], mean_steps=sum(r["steps"] for r in rows) / max(n, 1), eval_seconds=seconds,
+                streams=[[s.id for s in skill] for skill in cell.streams])
+
+
+def write_cell(suite_dir: Path, cell: Cell, result: dict[str, Any], seconds: float) -> dict[str, Any]:
+    """The cell's folder, written atomically with its metrics."""
+    from msgbench.run.stages import episodes_parquet
+
+    m = metrics(cell, result["episodes"], seconds)
+    files = {"spec.json": json.dumps(cell.describe(), indent=2).encode(),
+             "episodes.parquet": episodes_parquet(result["episodes"]),
+             "metrics.json": json.dumps(m, indent=2).encode()}
+    files.update({f"traces/{name}": blob for name, blob in result.get("traces", {}).items()})
+    write_folder(files, cell_dir(suite_dir, cell.key))
+    return m
+
+
+def write_failure(suite_dir: Path, cell: Cell, stage: str, error: str) -> None:
+    rec = dict(cell.describe(), status=FAILED, stage=stage, error=error, time=time.time())
+    write_folder({"spec.json": json.dumps(cell.describe(), indent=2).encode(),
+                  "failed.json": json.dumps(rec, indent=2).encode()}, cell_dir(suite_dir, cell.key))
+
+
+class EventLog:
+    """Append-only record of what a run did; tests read it to check sharing and resume."""
+
+    def __init__(self, suite_dir: Path, run_id: str):
+        self.path = Path(suite_dir) / "events.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.run_id = run_id
+
+    def __call__(self, event: str, key: str, **extra: Any) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(dict(run=self.run_id, time=time.time(), event=event, key=key, **extra)) + "\n")
+
+
+def read_events(suite_dir: Path) -> list[dict[str, Any]]:
+    path = Path(suite_dir) / "events.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def collect_table(suite_dir: Path, plan: Plan | None = None):
+    """One row per cell of the folder (and, given the plan, a 'missing' row for each cell
+    not yet run). Works on a partial run."""
+    import pandas as pd
+
+    rows, seen = [], set()
+    for d in sorted((Path(suite_dir) / "cells").glob("*/")):
+        for name in ("metrics.json", "failed.json"):
+            if (d / name).is_file():
+                rec = json.loads((d / name).read_text())
+                if plan is None or rec["key"] in {c.key for c in plan.cells}:
+                    rows.append(rec)
+                    seen.add(rec["key"])
+                break
+    for cell in plan.cells if plan else []:
+        if cell.key not in seen:
+            rows.append(dict(cell.describe(), status=MISSING))
+    cols = ["task", "demos", "seed", "method", "kind", "composer", "weighting", "particles", "status",
+            "episodes", "successes", "success", "ci95", "mean_steps", "eval_seconds", "key", "error"]
+    df = pd.DataFrame(rows)
+    for c in cols:
+        if c not in df:
+            df[c] = None
+    return df[cols + [c for c in ("options",) if c in df]]

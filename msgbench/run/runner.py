@@ -1,0 +1,285 @@
+"""Run a suite's plan on Ray: demos -> streams -> cells, each artefact once, resumable.
+
+The driver owns every file. Workers get their inputs as bytes through Ray's object
+store and return their artefacts as bytes, so no shared filesystem is assumed; the
+driver writes each one atomically (a temporary name, then a rename). A rerun skips
+whatever is already written, so ``kill -9`` loses only the work in flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from msgbench.run.artefacts import pack_folder, write_file, write_folder
+from msgbench.run.results import (
+    DONE,
+    EventLog,
+    cell_status,
+    collect_table,
+    write_cell,
+    write_failure,
+)
+from msgbench.suite.plan import Cell, Plan, StreamJob
+
+
+@dataclasses.dataclass
+class RunSummary:
+    cells: int
+    done: int
+    failed: int
+    skipped: int
+    seconds: float
+    workers: int
+    threads: int
+
+
+def _init_ray(workers: int, address: str | None) -> None:
+    import ray
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:  # "local": never join a cluster that happens to run on this machine
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
+
+
+def _error_text(e: BaseException) -> str:
+    return str(e).strip() or repr(e)
+
+
+class _Driver:
+    def __init__(self, plan: Plan, suite_dir: Path, cache: Path | None, threads: int, retries: int,
+                 log: EventLog, progress):
+        import ray
+
+        from msgbench.run import stages
+
+        self.ray, self.plan, self.suite_dir, self.cache = ray, plan, suite_dir, cache
+        self.threads, self.log, self.progress = threads, log, progress
+        opts = dict(num_cpus=1, max_retries=retries, retry_exceptions=True)
+        # simulator stages get a fresh worker process each, so no simulator state leaks
+        self.record = ray.remote(max_calls=1, **opts)(stages.record_demos)
+        self.train = ray.remote(**opts)(stages.train_stream)
+        self.evaluate = ray.remote(max_calls=1, **opts)(_evaluate_flat)
+        self.demo_ref: dict[str, Any] = {}
+        self.stream_ref: dict[str, Any] = {}
+        self.failed: dict[str, str] = {}  # demo key or stream id -> error
+        self.pending: dict[Any, tuple[str, Any, float]] = {}
+        self.local_demos: dict[str, Any] = {}
+
+    # demos -------------------------------------------------------------------------
+    def start_demos(self, keys: set[str]) -> None:
+        for key in sorted(keys):
+            job = self.plan.demo_jobs[key]
+            path = job.path(self.cache)
+            if (path / "manifest.json").is_file():
+                self.demo_ref[key] = self.ray.put(pack_folder(path))
+                self.progress.advance("demos")
+            else:
+                ref = self.record.remote(job, self.threads)
+                self.pending[ref] = ("demos", key, time.time())
+
+    def _demos(self, key: str):
+        from msgbench.data.demos import load_demo_set
+
+        if key not in self.local_demos:
+            self.local_demos[key] = load_demo_set(self.plan.demo_jobs[key].path(self.cache))
+        return self.local_demos[key]
+
+    # streams ---------------------------------------------------------------------------
+    def stream_path(self, job: StreamJob) -> Path:
+        from msgbench.run.stages import n_samples
+
+        m = n_samples(job, self._demos(job.demos.key)) if job.epochs else None
+        return job.path(m, self.cache)
+
+    def start_streams(self, jobs: list[StreamJob]) -> None:
+        for job in jobs:
+            if job.id in self.stream_ref or job.id in self.failed or job.id in self._pending_ids("streams"):
+                continue
+            path = self.stream_path(job)
+            if path.is_file():
+                self.stream_ref[job.id] = self.ray.put(path.read_bytes())
+                self.log("stream_cached", job.id, path=str(path))
+                self.progress.advance("streams")
+            else:
+                ref = self.train.remote(job, self.demo_ref[job.demos.key], self.threads)
+                self.pending[ref] = ("streams", job.id, time.time())
+
+    def _pending_ids(self, kind: str) -> set:
+        return {v[1] for v in self.pending.values() if v[0] == kind}
+
+    # cells -------------------------------------------------------------------------------
+    def cell_blocker(self, cell: Cell) -> str | None:
+        """Why a cell cannot run: the failed artefact it needs, if any."""
+        if cell.demos.key in self.failed:
+            return f"demos {cell.demos.key} failed:\n{self.failed[cell.demos.key]}"
+        for skill in cell.streams:
+            for job in skill:
+                if job.id in self.failed:
+                    return f"stream {job.choice.frame} (skill {job.choice.skill}) failed:\n{self.failed[job.id]}"
+        return None
+
+    def cell_ready(self, cell: Cell) -> bool:
+        return cell.demos.key in self.demo_ref and all(j.id in self.stream_ref for s in cell.streams for j in s)
+
+    def start_cell(self, cell: Cell) -> None:
+        flat = [self.stream_ref[j.id] for s in cell.streams for j in s]
+        ref = self.evaluate.remote(cell, self.threads, self.demo_ref[cell.demos.key], *flat)
+        self.pending[ref] = ("cells", cell, time.time())
+
+    # results --------------------------------------------------------------------------------
+    def finish(self, ref) -> tuple[str, Any, Any]:
+        kind, ident, t0 = self.pending.pop(ref)
+        try:
+            out = self.ray.get(ref)
+        except Exception as e:  # the task failed after its retries: record it, go on
+            return kind, ident, e
+        seconds = time.time() - t0
+        if kind == "demos":
+            job = self.plan.demo_jobs[ident]
+            write_folder(out, job.path(self.cache))
+            self.demo_ref[ident] = self.ray.put(out)
+            self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds)
+        elif kind == "streams":
+            blob, info = out
+            job = self.plan.stream_jobs[ident]
+            path = write_file(blob, self.stream_path(job))
+            self.stream_ref[ident] = self.ray.put(blob)
+            self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
+                     skill=job.choice.skill, frame=job.choice.frame, **info)
+        else:
+            m = write_cell(self.suite_dir, ident, out, seconds)
+            self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
+                     success=m["success"], episodes=m["episodes"], seconds=seconds)
+        return kind, ident, None
+
+
+def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
+    """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
+    from msgbench.run.stages import evaluate_cell
+
+    it = iter(stream_blobs)
+    grouped = [[next(it) for _ in skill] for skill in cell.streams]
+    return evaluate_cell(cell, demo_files, grouped, threads)
+
+
+class _Progress:
+    """A rich progress display of demos, streams and cells (done / running / failed, ETA)."""
+
+    def __init__(self, console, totals: dict[str, int], done_cells: int, enabled: bool):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                            console=console, disable=not enabled, transient=False)
+        self.ids = {k: self.bar.add_task(k, total=v) for k, v in totals.items()}
+        self.bar.update(self.ids["cells"], completed=done_cells)
+        self.failed = {k: 0 for k in totals}
+
+    def advance(self, kind: str) -> None:
+        self.bar.advance(self.ids[kind])
+
+    def fail(self, kind: str) -> None:
+        self.failed[kind] += 1
+        self.bar.advance(self.ids[kind])
+
+    def describe(self, running: dict[str, int]) -> None:
+        for kind, tid in self.ids.items():
+            extra = [f"{running.get(kind, 0)} running"] + ([f"{self.failed[kind]} failed"] if self.failed[kind] else [])
+            self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})")
+
+
+def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address: str | None = None,
+             cache: Path | None = None, console=None, progress: bool = True) -> RunSummary:
+    """Run every cell of ``plan`` that is not done yet, writing results under ``suite_dir``."""
+    import ray
+    from rich.console import Console
+
+    console = console or Console()
+    cpus = os.cpu_count() or 1
+    workers = workers or cpus
+    threads = max(1, cpus // workers) if not address else 1  # one worker may use every core
+    suite_dir = Path(suite_dir)
+    suite_dir.mkdir(parents=True, exist_ok=True)
+    (suite_dir / "suite.json").write_text(json.dumps(plan.suite.model_dump(mode="json"), indent=2))
+    log = EventLog(suite_dir, uuid.uuid4().hex[:8])
+    t0 = time.time()
+    todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
+    skipped = len(plan.cells) - len(todo)
+    streams = {j.id: j for c in todo for s in c.streams for j in s}
+    demo_keys = {c.demos.key for c in todo}
+    bar = _Progress(console, dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells)),
+                    skipped, progress)
+    log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads)
+    _init_ray(workers, address)
+    done = failed = 0
+    try:
+        with bar.bar:
+            d = _Driver(plan, suite_dir, cache, threads, plan.suite.run.max_retries, log, bar)
+            d.start_demos(demo_keys)
+            waiting = list(todo)
+            while waiting or d.pending:
+                for job_key in list(d.demo_ref):  # streams whose demos are ready
+                    d.start_streams([j for j in streams.values() if j.demos.key == job_key])
+                still = []
+                for cell in waiting:
+                    why = d.cell_blocker(cell)
+                    if why is not None:
+                        write_failure(suite_dir, cell, "dependency", why)
+                        log("cell_failed", cell.key, method=cell.method.label(), task=cell.task.name, error=why)
+                        bar.fail("cells")
+                        failed += 1
+                    elif d.cell_ready(cell):
+                        d.start_cell(cell)
+                    else:
+                        still.append(cell)
+                waiting = still
+                running = {}
+                for kind, *_ in d.pending.values():
+                    running[kind] = running.get(kind, 0) + 1
+                bar.describe(running)
+                if not d.pending:
+                    if waiting:  # nothing runs and nothing can start: a planning bug, not a hang
+                        raise RuntimeError(f"{len(waiting)} cells wait on artefacts that nobody makes")
+                    break
+                ready, _ = ray.wait(list(d.pending), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    kind, ident, err = d.finish(ref)
+                    if err is None:
+                        bar.advance(kind)
+                        done += kind == "cells"
+                        continue
+                    text = _error_text(err)
+                    bar.fail(kind)
+                    if kind == "cells":
+                        write_failure(suite_dir, ident, "evaluate", text)
+                        log("cell_failed", ident.key, method=ident.method.label(), task=ident.task.name, error=text)
+                        failed += 1
+                    else:
+                        d.failed[ident] = text
+                        log(f"{kind}_failed", ident, error=text)
+    except KeyboardInterrupt:
+        for ref in list(d.pending) if "d" in locals() else []:
+            ray.cancel(ref, force=True)
+        log("run_interrupted", plan.suite.name)
+        raise
+    finally:
+        ray.shutdown()
+        collect_table(suite_dir, plan).to_parquet(suite_dir / "table.parquet", index=False)
+    seconds = time.time() - t0
+    log("run_end", plan.suite.name, done=done, failed=failed, seconds=seconds)
+    return RunSummary(len(plan.cells), done, failed, skipped, seconds, workers, threads)

@@ -1,0 +1,167 @@
+"""The stages a worker runs: record demos, train one stream, evaluate one cell.
+
+Each takes plain data and artefact bytes and returns bytes and rows, so it runs the
+same in a Ray worker on another machine as in this process. Nothing here knows Ray.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from msgbench.run.artefacts import (
+    Files,
+    node_cache,
+    pack_folder,
+    write_file,
+    write_folder,
+)
+from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
+
+
+def _threads(n: int) -> None:
+    torch.set_num_threads(max(1, n))
+
+
+def local_demos(job: DemoJob, files: Files):
+    """The demo set, unpacked once per node under its content key."""
+    from msgbench.data.demos import load_demo_set
+
+    path = job.path(node_cache())
+    if not (path / "manifest.json").exists():
+        write_folder(files, path)
+    return load_demo_set(path)
+
+
+def n_samples(job: StreamJob, demos) -> int:
+    from msgbench.data.dataset import stream_samples
+
+    s = stream_samples(demos.demos, job.choice.skill, job.choice.frame, job.cfg.horizon, job.cfg.frame_rule,
+                       job.choice.context)
+    return int(s.obs.shape[0])
+
+
+def record_demos(job: DemoJob, threads: int = 1) -> Files:
+    """Record the demo set (ManiSkill physics) and return its folder's files."""
+    import tempfile
+
+    from msgbench.data.demos import get_demos
+
+    _threads(threads)
+    with tempfile.TemporaryDirectory(prefix="msgbench-demos-") as root:
+        ds = get_demos(task_spec(job.task), job.n, job.seed, root=Path(root))
+        return pack_folder(ds.path)
+
+
+def train_stream(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
+    """Train one stream; returns the checkpoint's bytes and what the record needs."""
+    import tempfile
+
+    from msgbench.policy.store import get_stream
+
+    _threads(threads)
+    demos = local_demos(job.demos, demo_files)
+    m = n_samples(job, demos)
+    train = job.train_config(m)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="msgbench-stream-") as root:
+        get_stream(demos, job.choice, job.cfg, train, root=Path(root))
+        path = job.path(m, Path(root))
+        blob = path.read_bytes()
+    return blob, dict(samples=m, steps=train.steps, seconds=time.perf_counter() - t0)
+
+
+def build_policy(cell: Cell, streams, demos):
+    """The cell's policy over loaded streams (per skill, frame order)."""
+    from msgbench.compose.policy import MSGPolicy
+    from msgbench.policy.single import SingleStreamPolicy
+
+    m = cell.method
+    if not m.is_msg:
+        return SingleStreamPolicy([s[0] for s in streams], steps=m.ode_steps, seed=cell.seed)
+    extra: dict[str, Any] = {}
+    if m.k > 1:  # particles' virtual poses are drawn from the demos' EE start poses
+        extra["start_poses"] = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
+    return MSGPolicy([list(s) for s in streams], m.composer, m.weighting, steps=m.ode_steps,
+                     normalise_weights=m.normalise_weights, seed=cell.seed,
+                     exec_horizon=cell.eval["exec_horizon"], particles=m.k, mcmc_steps=m.mcmc_steps,
+                     eta=m.eta, sample_matching=m.sample_matching, **extra)
+
+
+def _trace(episode, spec, cell: Cell, index: int) -> tuple[str, bytes] | None:
+    """The episode's Rerun recording, as bytes; None if the viewer package is absent."""
+    import tempfile
+
+    try:
+        from msgbench.viz.record import record_episode
+    except ImportError:
+        return None
+    labels = [[s.choice.frame for s in skill] for skill in cell.streams]
+    name = f"episode_{index:03d}_seed{episode.seed}.rrd"
+    with tempfile.TemporaryDirectory(prefix="msgbench-trace-") as root:
+        record_episode(episode, spec, Path(root) / name, stream_labels=labels,
+                       meta=dict(cell=cell.key, method=cell.method.label(), task=spec.name,
+                                 seed=cell.seed, demos=cell.n_demos))
+        files = {str(p.relative_to(root)): p.read_bytes() for p in sorted(Path(root).rglob("*")) if p.is_file()}
+    return name, files
+
+
+def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
+                  threads: int = 1) -> dict[str, Any]:
+    """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files."""
+    from msgbench.data.skills import skill_timeouts
+    from msgbench.policy.checkpoint import load_stream
+    from msgbench.tasks.env import make_env
+    from msgbench.tasks.rollout import RolloutConfig, run_episode
+
+    _threads(threads)
+    spec = task_spec(cell.task)
+    demos = local_demos(cell.demos, demo_files)
+    streams = []
+    for skill_jobs, blobs in zip(cell.streams, stream_blobs):
+        skill = []
+        for job, blob in zip(skill_jobs, blobs):
+            path = job.path(n_samples(job, demos) if job.epochs else None, node_cache())
+            if not path.exists():
+                write_file(blob, path)
+            skill.append(load_stream(path))
+        streams.append(skill)
+    policy = build_policy(cell, streams, demos)
+    ev = cell.eval
+    timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills) if ev["skill_timeouts"] else None
+    env = make_env(spec)
+    rows, traces = [], {}
+    try:
+        for i, seed in enumerate(cell.eval_seeds):
+            traced = i < cell.trace_episodes
+            cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
+                                max_steps=ev["max_steps"])
+            if traced and hasattr(cfg, "record_objects"):
+                cfg.record_objects = True
+            ep = run_episode(spec, env, policy, seed, cfg)
+            rows.append(dict(episode=i, seed=seed, success=bool(ep.success), steps=int(ep.steps),
+                             wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
+            if traced:
+                try:
+                    out = _trace(ep, spec, cell, i)
+                except Exception:  # a trace must never cost the episode's result
+                    rows[-1]["trace_error"] = traceback.format_exc(limit=3)
+                    out = None
+                if out is not None:
+                    traces.update(out[1])
+    finally:
+        env.close()
+    return dict(episodes=rows, traces=traces)
+
+
+def episodes_parquet(rows: list[dict[str, Any]]) -> bytes:
+    import pandas as pd
+
+    buf = io.BytesIO()
+    pd.DataFrame(rows).to_parquet(buf, index=False)
+    return buf.getvalue()

@@ -1,0 +1,176 @@
+"""A suite's plan: its cells, and the demo and stream jobs they need, each with a content key.
+
+Pure: nothing here runs a simulator or trains. A stream is one job however many methods
+use it (the 24 method variants of the paper's Tab. II on one (task, demos, seed) need
+each stream once), and its key is the stream cache's own key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from msgbench.data.demos import cache_root, demo_key
+from msgbench.policy.baselines import StreamChoice, baseline_streams, msg_streams
+from msgbench.policy.network import NetConfig
+from msgbench.policy.priors import PriorConfig
+from msgbench.policy.store import stream_path
+from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import TrainConfig
+from msgbench.suite.schema import Method, Suite, TaskEntry
+from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
+from msgbench.tasks.spec import TaskSpec
+
+
+def content_key(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def task_spec(entry: TaskEntry) -> TaskSpec:
+    from msgbench.tasks.registry import get_task
+
+    spec = get_task(entry.name)
+    if entry.env_kwargs:
+        spec = dataclasses.replace(spec, env_kwargs={**spec.env_kwargs, **entry.env_kwargs})
+    return spec
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoJob:
+    task: TaskEntry
+    n: int
+    seed: int
+
+    @cached_property
+    def key(self) -> str:
+        spec = task_spec(self.task)
+        return demo_key(spec.name, spec.env_id, spec.expert_version, self.seed, self.n,
+                        dict(spec.env_kwargs), dict(spec.variation))
+
+    def path(self, root: Path | None = None) -> Path:
+        return (root or cache_root()) / "demos" / self.task.name / self.key
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamJob:
+    """One stream to train. With ``epochs``, the step count follows from the number of
+    training samples, known once the demos exist (``train_config(n_samples)``)."""
+
+    demos: DemoJob
+    choice: StreamChoice
+    cfg: StreamConfig
+    train: TrainConfig
+    epochs: float | None = None
+
+    @cached_property
+    def id(self) -> str:
+        """Identity before the step count is resolved (equal to the key's inputs otherwise)."""
+        return content_key(dict(demos=self.demos.key, choice=dataclasses.asdict(self.choice),
+                                cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs))
+
+    def train_config(self, n_samples: int | None = None) -> TrainConfig:
+        if self.epochs is None:
+            return self.train
+        if n_samples is None:
+            raise ValueError("an epoch budget needs the number of training samples")
+        steps = max(1, math.ceil(self.epochs * n_samples / self.train.batch))
+        return dataclasses.replace(self.train, steps=steps)
+
+    def path(self, n_samples: int | None = None, root: Path | None = None) -> Path:
+        return stream_path((self.demos.task.name, self.demos.key), self.choice, self.cfg,
+                           self.train_config(n_samples), root)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(skill=self.choice.skill, frame=self.choice.frame, context=list(self.choice.context),
+                    cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One evaluated (task, demo count, seed, method)."""
+
+    suite: str
+    task: TaskEntry
+    n_demos: int
+    seed: int
+    method: Method
+    demos: DemoJob
+    streams: tuple[tuple[StreamJob, ...], ...]  # per skill, in the skill's frame order
+    eval_seeds: tuple[int, ...]
+    eval: dict[str, Any]
+    trace_episodes: int
+
+    @cached_property
+    def key(self) -> str:
+        return content_key(self.identity())
+
+    def identity(self) -> dict[str, Any]:
+        """Exactly what changes the cell's results (not its label, not its traces)."""
+        return dict(task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
+                    method=self.method.model_dump(exclude={"name"}),
+                    streams=[[s.id for s in skill] for skill in self.streams],
+                    eval=self.eval, eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
+
+    def describe(self) -> dict[str, Any]:
+        m = self.method
+        return dict(suite=self.suite, key=self.key, task=self.task.name, demos=self.n_demos, seed=self.seed,
+                    method=m.label(), kind="msg" if m.is_msg else "baseline",
+                    baseline=m.baseline, composer=m.composer, weighting=m.weighting, particles=m.k,
+                    options=m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
+                    eval=self.eval, eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
+                    demo_key=self.demos.key)
+
+
+@dataclasses.dataclass
+class Plan:
+    suite: Suite
+    cells: list[Cell]
+    demo_jobs: dict[str, DemoJob]
+    stream_jobs: dict[str, StreamJob]
+
+    @property
+    def episodes(self) -> int:
+        return sum(len(c.eval_seeds) for c in self.cells)
+
+
+def stream_config(suite: Suite, method: Method) -> StreamConfig:
+    return StreamConfig(horizon=suite.model.horizon, net=NetConfig(down_dims=tuple(suite.model.down_dims)),
+                        prior=PriorConfig(kind=method.prior), condition=method.conditioning,
+                        frame_rule=suite.eval.frames)
+
+
+def method_choices(spec: TaskSpec, method: Method) -> list[list[StreamChoice]]:
+    if method.is_msg:
+        return msg_streams(spec)
+    return [[c] for c in baseline_streams(spec, method.baseline)]
+
+
+def make_plan(suite: Suite) -> Plan:
+    start = EVAL_SEED_START if suite.eval.split == "test" else VAL_SEED_START
+    eval_seeds = tuple(range(start, start + suite.eval.episodes))
+    eval_opts = suite.eval.model_dump(exclude={"episodes", "split"})
+    cells, demo_jobs, stream_jobs = [], {}, {}
+    for entry in suite.tasks:
+        spec = task_spec(entry)
+        for n in suite.demos:
+            dj = DemoJob(entry, n, suite.demo_seed)
+            demo_jobs.setdefault(dj.key, dj)
+            for seed in suite.seeds:
+                train = TrainConfig(steps=suite.train.steps, batch=suite.train.batch, lr=suite.train.lr, seed=seed)
+                for method in suite.methods:
+                    cfg = stream_config(suite, method)
+                    skills = []
+                    for choices in method_choices(spec, method):
+                        jobs = []
+                        for c in choices:
+                            job = StreamJob(dj, c, cfg, train, suite.train.epochs)
+                            jobs.append(stream_jobs.setdefault(job.id, job))
+                        skills.append(tuple(jobs))
+                    cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
+                                      eval_opts, suite.traces.episodes))
+    return Plan(suite, cells, demo_jobs, stream_jobs)

@@ -1,0 +1,35 @@
+"""Find a suite from what the user typed: a YAML path, a name under suites/, or a results folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from msgbench.suite.loader import SuiteError, load_suite
+from msgbench.suite.schema import Suite
+
+SUITES_DIR = Path("suites")
+
+
+def suite_files() -> list[Path]:
+    return sorted(SUITES_DIR.glob("*.yaml"))
+
+
+def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, Any] | None = None) -> Suite:
+    """``arg`` is a suite file, a suite name in suites/, or the name of a results folder
+    (whose suite.json the last run wrote)."""
+    path = Path(arg)
+    if path.suffix in (".yaml", ".yml") or path.is_file():
+        return load_suite(path, overrides)
+    if (SUITES_DIR / f"{arg}.yaml").is_file():
+        return load_suite(SUITES_DIR / f"{arg}.yaml", overrides)
+    snapshot = results / arg / "suite.json"
+    if snapshot.is_file():
+        import json
+
+        data = json.loads(snapshot.read_text())
+        data.update(overrides or {})
+        return Suite.model_validate(data)
+    known = ", ".join(p.stem for p in suite_files()) or "none"
+    raise SuiteError(f"{arg}: no such suite file, no suites/{arg}.yaml and no {snapshot}; "
+                     f"suites here: {known}")

@@ -1,0 +1,203 @@
+"""The suite schema: what a YAML suite may say, with defaults, validated by pydantic.
+
+A suite is tasks x demo counts x seeds x methods. A method is a single-frame baseline or
+an MSG composition (composer x weighting plus the options of the paper's ablations).
+``grid:`` entries expand to every combination of their lists (see ``loader``).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from msgbench.compose.composers import COMPOSERS
+from msgbench.compose.weights import WEIGHTINGS
+from msgbench.policy.baselines import BASELINES
+from msgbench.policy.priors import PRIORS
+
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+DEFAULT_PARTICLES = 16  # K for particle weightings when a method does not say
+
+Composer = Literal[COMPOSERS]  # type: ignore[valid-type]
+WeightingName = Literal[WEIGHTINGS]  # type: ignore[valid-type]
+Baseline = Literal[BASELINES]  # type: ignore[valid-type]
+Prior = Literal[PRIORS]  # type: ignore[valid-type]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Method(Strict):
+    """One evaluated method. Stream options (prior, conditioning) change the trained
+    streams; the others change only the composition."""
+
+    name: str | None = Field(None, description="label in tables; default: built from the options")
+    baseline: Baseline | None = None
+    composer: Composer | None = None
+    weighting: WeightingName | None = None
+    prior: Prior = "pose"
+    conditioning: bool = True
+    sample_matching: bool = True
+    mcmc_steps: int = Field(3, ge=0)
+    particles: int | None = Field(None, ge=1, description="K; default 16 for particle weightings, else 1")
+    ode_steps: int = Field(10, ge=1)
+    eta: float = Field(0.01, gt=0)
+    normalise_weights: bool = True
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> Method:
+        if self.baseline is None and self.composer is None:
+            raise ValueError("a method needs either baseline (one of " + ", ".join(BASELINES)
+                             + ") or composer (one of " + ", ".join(COMPOSERS) + ")")
+        if self.baseline is not None and (self.composer or self.weighting):
+            raise ValueError("a method is either a baseline or an MSG composition: "
+                             "give baseline, or composer + weighting, not both")
+        if self.composer is not None and self.weighting is None:
+            raise ValueError(f"composer {self.composer!r} needs a weighting (one of {', '.join(WEIGHTINGS)})")
+        if self.weighting and self.weighting.startswith("particle") and self.particles is not None \
+                and self.particles < 2:
+            raise ValueError(f"weighting {self.weighting} needs particles >= 2, got {self.particles}")
+        return self
+
+    @property
+    def is_msg(self) -> bool:
+        return self.composer is not None
+
+    @property
+    def k(self) -> int:
+        """Particles per stream, with the default resolved."""
+        if self.particles is not None:
+            return self.particles
+        return DEFAULT_PARTICLES if (self.weighting or "").startswith("particle") else 1
+
+    def label(self) -> str:
+        """The method's name in tables: given, or the kind plus every non-default option."""
+        if self.name:
+            return self.name
+        base = self.baseline if self.baseline else f"msg:{self.composer}:{self.weighting}"
+        defaults = Method(baseline="global") if self.baseline else Method(composer="flow", weighting="constant")
+        skip = {"name", "baseline", "composer", "weighting", "particles"}
+        if self.baseline:
+            skip |= {"sample_matching", "mcmc_steps", "eta", "normalise_weights"}
+        extras = [f"{f}={getattr(self, f)}" for f in type(self).model_fields
+                  if f not in skip and getattr(self, f) != getattr(defaults, f)]
+        if self.is_msg and self.k != defaults.k and not (self.weighting.startswith("particle")
+                                                          and self.k == DEFAULT_PARTICLES):
+            extras.append(f"K={self.k}")
+        return base + "".join(f"+{e}" for e in extras)
+
+
+class TaskEntry(Strict):
+    """A task, optionally with extra ``gym.make`` kwargs (they change the demos too)."""
+
+    name: str
+    env_kwargs: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _shorthand(cls, v: Any) -> Any:
+        return {"name": v} if isinstance(v, str) else v
+
+    @field_validator("name")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        from msgbench.tasks.registry import UnknownTaskError, get_task
+
+        try:
+            return get_task(v).name
+        except UnknownTaskError as e:
+            raise ValueError(str(e)) from None
+
+
+class TrainOptions(Strict):
+    """steps per stream, or a fixed number of epochs over each stream's samples (the same
+    for every demo count, as in the paper's data-scaling study)."""
+
+    steps: int = Field(1500, ge=1)
+    epochs: float | None = Field(None, gt=0)
+    batch: int = Field(128, ge=1)
+    lr: float = Field(1e-3, gt=0)
+
+
+class ModelOptions(Strict):
+    horizon: int = Field(16, ge=2)
+    down_dims: tuple[int, ...] = Field((32, 64), min_length=1)
+
+
+class EvalOptions(Strict):
+    """split: test (seeds from 10_000) or val (seeds from 5_000, for tuning)."""
+
+    episodes: int = Field(30, ge=1)
+    split: Literal["test", "val"] = "test"
+    exec_horizon: int = Field(8, ge=1)
+    max_steps: int | None = Field(None, ge=1, description="cap on env steps; default: the task's budget")
+    frames: Literal["skill_start", "every_chunk"] = "skill_start"
+    skill_timeouts: bool = True
+
+
+class TraceOptions(Strict):
+    """Rerun recordings of the first ``episodes`` episodes of each cell (0: none)."""
+
+    episodes: int = Field(0, ge=0)
+
+
+class RunOptions(Strict):
+    max_retries: int = Field(1, ge=0)
+
+
+class Suite(Strict):
+    name: str
+    description: str = ""
+    tasks: list[TaskEntry] = Field(min_length=1)
+    demos: list[int] = Field(min_length=1)
+    seeds: list[int] = Field([0], min_length=1)
+    demo_seed: int = Field(0, ge=0, description="first reset seed of the demos")
+    methods: list[Method] = Field(min_length=1)
+    train: TrainOptions = TrainOptions()
+    model: ModelOptions = ModelOptions()
+    eval: EvalOptions = EvalOptions()
+    traces: TraceOptions = TraceOptions()
+    run: RunOptions = RunOptions()
+
+    @field_validator("name")
+    @classmethod
+    def _plain_name(cls, v: str) -> str:
+        if not NAME_PATTERN.match(v) or ".." in v:
+            raise ValueError(f"must be a plain folder name (letters, digits, '-', '_', '.'), since the "
+                             f"results go to results/<name>; got {v!r}")
+        return v
+
+    @field_validator("demos")
+    @classmethod
+    def _positive_demos(cls, v: list[int]) -> list[int]:
+        bad = [n for n in v if n < 1]
+        if bad:
+            raise ValueError(f"demo counts must be >= 1, got {bad}")
+        return sorted(set(v))
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: list[int]) -> list[int]:
+        bad = [s for s in v if s < 0]
+        if bad:
+            raise ValueError(f"seeds must be >= 0, got {bad}")
+        return sorted(set(v))
+
+    @model_validator(mode="after")
+    def _unique_methods(self) -> Suite:
+        seen_label: dict[str, int] = {}
+        seen_opts: dict[str, int] = {}
+        for i, m in enumerate(self.methods):
+            opts = m.model_copy(update={"name": None}).label()  # the options alone
+            for seen, key, what in ((seen_label, m.label(), "name"), (seen_opts, opts, "options")):
+                if key in seen:
+                    raise ValueError(f"methods {seen[key]} and {i} have the same {what} ({key}); "
+                                     "remove one, or change it")
+                seen[key] = i
+        names = [t.name for t in self.tasks]
+        if len(set(names)) != len(names):
+            raise ValueError(f"tasks are listed twice: {names}")
+        return self
