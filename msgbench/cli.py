@@ -154,12 +154,12 @@ def train(
         typer.echo(str(stream_path(demos, choice, cfg, train_cfg)))
 
 
-def _suite_or_exit(arg: str, results, overrides=None):
+def _suite_or_exit(arg: str, results, overrides=None, prefer_run: bool = False):
     from msgbench.suite.loader import SuiteError
     from msgbench.suite.resolve import find_suite
 
     try:
-        return find_suite(arg, results, overrides)
+        return find_suite(arg, results, overrides, prefer_run)
     except SuiteError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
@@ -171,6 +171,22 @@ def _csv(values: list[str] | None) -> list[str] | None:
     return [v for item in values for v in item.split(",") if v]
 
 
+def _overrides(tasks, seeds, episodes) -> dict:
+    """The command line's quick-subset options, as suite overrides."""
+    overrides: dict = {}
+    if tasks:
+        overrides["tasks"] = _csv(tasks)
+    if seeds:
+        try:
+            overrides["seeds"] = [int(v) for v in _csv(seeds)]
+        except ValueError:
+            typer.echo(f"error: --seeds takes integers, got {seeds}", err=True)
+            raise typer.Exit(2) from None
+    if episodes:
+        overrides["eval"] = {"episodes": episodes}
+    return overrides
+
+
 RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites' results")
 
 
@@ -178,6 +194,9 @@ RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites
 def validate(
     suite: str = typer.Argument(..., help="suite file (suites/*.yaml) or suite name"),
     json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes"}'),
+    tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
+    seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
+    episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
     results: Path = RESULTS_OPTION,
 ) -> None:
     """Check a suite without running it: print its cell count and the work still to do.
@@ -190,7 +209,7 @@ def validate(
 
     from msgbench.run.status import work_left
 
-    s = _suite_or_exit(suite, results)
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
     work = work_left(s, results / s.name)
     if json_out:
         typer.echo(json.dumps({k: work[k] for k in ("cells", "streams_to_train", "episodes")}))
@@ -226,18 +245,7 @@ def run(
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
 
-    overrides: dict = {}
-    if tasks:
-        overrides["tasks"] = _csv(tasks)
-    if seeds:
-        try:
-            overrides["seeds"] = [int(v) for v in _csv(seeds)]
-        except ValueError:
-            typer.echo(f"error: --seeds takes integers, got {seeds}", err=True)
-            raise typer.Exit(2) from None
-    if episodes:
-        overrides["eval"] = {"episodes": episodes}
-    s = _suite_or_exit(suite, results, overrides)
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
     console = Console()
     plan = make_plan(s)
     try:
@@ -289,7 +297,7 @@ def report(
         typer.echo(f"error: no suite results under {results}/; run `msgbench run SUITE` first", err=True)
         raise typer.Exit(2)
     for name in names:
-        s = _suite_or_exit(name, results)
+        s = _suite_or_exit(name, results, prefer_run=True)  # what was run, with its subset
         md, html = write_report(s, results / s.name, out)
         typer.echo(f"{md}\n{html}")
 
@@ -347,6 +355,35 @@ def version() -> None:
     import importlib.metadata
 
     typer.echo(importlib.metadata.version("msgbench"))
+
+
+@app.command()
+def view(
+    path: str = typer.Argument(..., help="an episode (.rrd or its .npz), a cell folder, or a suite's results folder"),
+    port: int = typer.Option(8080, "--port", min=0, help="port to serve on (0: any free port)"),
+    host: str = typer.Option("127.0.0.1", "--host", help="address to bind; 0.0.0.0 exposes it to the network"),
+) -> None:
+    """Serve recorded episodes in the browser (viser): scene, trajectories, particles, weights.
+
+    Prints the URL and serves until Ctrl-C.
+    """
+    import time
+
+    from msgbench.viz.viewer import serve
+
+    try:
+        viewer = serve(path, host=host, port=port)
+    except FileNotFoundError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"{len(viewer.episodes)} episode(s): {viewer.url}  (Ctrl-C to stop)")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
 
 
 if __name__ == "__main__":

@@ -16,3 +16,25 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_mean_ci(groups, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """Mean and bootstrap interval of a nested average: ``groups`` is a list (e.g. tasks) of
+    lists (e.g. seeds) of 0/1 episode arrays. The statistic averages episodes, then seeds,
+    then tasks, so each counts equally at its level; episodes are resampled within their
+    seed. Returns (mean, lo, hi); an empty input gives NaNs."""
+    import numpy as np
+
+    groups = [[np.asarray(e, dtype=float) for e in g if len(e)] for g in groups]
+    groups = [g for g in groups if g]
+    if not groups:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    point = float(np.mean([np.mean([e.mean() for e in g]) for g in groups]))
+    boots = np.zeros(n_boot)
+    for g in groups:
+        per_seed = np.stack([e[rng.integers(0, len(e), (n_boot, len(e)))].mean(1) for e in g])
+        boots += per_seed.mean(0)
+    boots /= len(groups)
+    alpha = (1 - level) / 2
+    return point, float(np.quantile(boots, alpha)), float(np.quantile(boots, 1 - alpha))

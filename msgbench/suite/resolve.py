@@ -15,15 +15,21 @@ def suite_files() -> list[Path]:
     return sorted(SUITES_DIR.glob("*.yaml"))
 
 
-def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, Any] | None = None) -> Suite:
+def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, Any] | None = None,
+               prefer_run: bool = False) -> Suite:
     """``arg`` is a suite file, a suite name in suites/, or the name of a results folder
-    (whose suite.json the last run wrote)."""
+    (whose suite.json the last run wrote, with its command-line subset). ``prefer_run``
+    takes that snapshot first, so a report describes what was run."""
     path = Path(arg)
+    snapshot = results / path.stem / "suite.json"
+    if prefer_run and snapshot.is_file() and not overrides:
+        import json
+
+        return Suite.model_validate(json.loads(snapshot.read_text()))
     if path.suffix in (".yaml", ".yml") or path.is_file():
         return load_suite(path, overrides)
     if (SUITES_DIR / f"{arg}.yaml").is_file():
         return load_suite(SUITES_DIR / f"{arg}.yaml", overrides)
-    snapshot = results / arg / "suite.json"
     if snapshot.is_file():
         import json
 

@@ -1,0 +1,141 @@
+"""``msgbench report``: a suite's results as Markdown and a self-contained HTML page.
+
+The Markdown links its PNG plots (written beside it); the HTML embeds them, so it can
+be mailed or opened anywhere.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime
+import html
+from pathlib import Path
+
+import pandas as pd
+
+from msgbench.report import plots
+from msgbench.report.tables import (
+    Results,
+    ablation_table,
+    composer_weighting_table,
+    main_table,
+    problem_cells,
+    scaling_data,
+)
+from msgbench.suite.plan import make_plan
+from msgbench.suite.schema import Suite
+
+
+def markdown_table(df: pd.DataFrame, index: str = "") -> str:
+    cols = [index, *map(str, df.columns)]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for idx, row in df.iterrows():
+        lines.append("| " + " | ".join([str(idx), *(str(v) for v in row)]) + " |")
+    return "\n".join(lines)
+
+
+def _budget(s: Suite) -> str:
+    t = s.train
+    if t.epochs is not None:
+        return (f"{t.epochs:g} epochs per stream over its own samples, the same for every demo count "
+                f"(batch {t.batch})")
+    return f"{t.steps} optimiser steps per stream (batch {t.batch}), the same for every demo count"
+
+
+def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[Path]]]:
+    """(title, markdown body, figures) per section."""
+    st = r.table["status"].value_counts().to_dict()
+    n_ep = int(sum(len(e) for e in r.episodes.values()))
+    split = "evaluation seeds from 10000" if s.eval.split == "test" else "validation seeds from 5000"
+    intro = (f"{s.description}\n\n" if s.description else "") + (
+        f"- cells: {len(r.table)} ({st.get('done', 0)} done, {st.get('failed', 0)} failed, "
+        f"{st.get('missing', 0)} missing); {n_ep} episodes in all\n"
+        f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))}; "
+        f"seeds: {', '.join(map(str, s.seeds))}; {s.eval.episodes} episodes per cell ({split})\n"
+        f"- training: {_budget(s)}\n"
+        "- success is ManiSkill's own `info[\"success\"]`. Each entry: mean [95% interval] "
+        "(n = episodes behind it): Wilson for one task, bootstrap (episodes resampled within seeds) for "
+        "averages over tasks and for deltas; ± is the std over seeds where there are several. "
+        "`*` marks an entry with failed or missing cells, `–` one with no finished cell.")
+    out = [("Run", intro, [])]
+    for n in r.demo_counts:
+        body = markdown_table(main_table(r, n), "method")
+        out.append((f"Methods x tasks ({n} demos)", body, [plots.success_bars(r, n, figdir / f"success_{n}.png")]))
+        cw = composer_weighting_table(r, n)
+        if cw is not None:
+            out.append((f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), []))
+        ab = ablation_table(r, n)
+        if ab is not None:
+            out.append((f"Ablation deltas ({n} demos)",
+                        "Success minus the base method's (same composer and weighting, default options), "
+                        "with a bootstrap 95% interval of the difference.\n\n" + markdown_table(ab, "ablation"), []))
+    if len(r.demo_counts) > 1:
+        fig = plots.scaling(scaling_data(r), figdir / "scaling.png", _budget(s))
+        out.append(("Data scaling", f"Success vs number of demos; training budget: {_budget(s)}.", [fig]))
+    weights = plots.weight_schedules(r, figdir)
+    if weights:
+        out.append(("Stream weights vs progress",
+                    "The paper's Fig. 6 panels per task: (a) progress schedules, (b) variance weights from the "
+                    "demos (the logvar training targets), (c) weights the logvar models infer, (d) particle-"
+                    "variance weights, from the recorded traces.", weights))
+    bad = problem_cells(r)
+    if len(bad):
+        out.append(("Failed and missing cells", markdown_table(bad.set_index("task"), "task"), []))
+    return out
+
+
+def write_report(suite: Suite, suite_dir: Path, out_dir: Path) -> tuple[Path, Path]:
+    """Write ``<out_dir>/<suite>.md`` (plots in ``<suite>_files/``) and ``<suite>.html``."""
+    out_dir = Path(out_dir)
+    figdir = out_dir / f"{suite.name}_files"
+    figdir.mkdir(parents=True, exist_ok=True)
+    r = Results(make_plan(suite), suite_dir)
+    sections = _sections(suite, r, figdir)
+    stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+    md = [f"# msgbench report: {suite.name}", f"_generated {stamp} from {suite_dir}_"]
+    page = [f"<h1>msgbench report: {html.escape(suite.name)}</h1>",
+            f"<p><em>generated {stamp} from {html.escape(str(suite_dir))}</em></p>"]
+    for title, body, figs in sections:
+        md += [f"## {title}", body] + [f"![{f.stem}]({figdir.name}/{f.name})" for f in figs if f]
+        page += [f"<h2>{html.escape(title)}</h2>", _html_body(body)]
+        for f in figs:
+            if f:
+                data = base64.b64encode(f.read_bytes()).decode()
+                page.append(f'<img alt="{f.stem}" src="data:image/png;base64,{data}" style="max-width:100%">')
+    md_path, html_path = out_dir / f"{suite.name}.md", out_dir / f"{suite.name}.html"
+    md_path.write_text("\n\n".join(md) + "\n")
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
+             "th{background:#f3f3f3}")
+    html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(suite.name)}"
+                         f"</title><style>{style}</style></head><body>{''.join(page)}</body></html>\n")
+    return md_path, html_path
+
+
+def _html_body(md: str) -> str:
+    """Our Markdown subset (tables, bullets, paragraphs) as HTML."""
+    out, rows, bullets = [], [], []
+
+    def flush():
+        if rows:
+            head, *body = rows
+            cells = lambda r, t: "".join(f"<{t}>{html.escape(c.strip())}</{t}>" for c in r)  # noqa: E731
+            out.append("<table><tr>" + cells(head, "th") + "</tr>"
+                       + "".join("<tr>" + cells(r, "td") + "</tr>" for r in body) + "</table>")
+            rows.clear()
+        if bullets:
+            out.append("<ul>" + "".join(f"<li>{html.escape(b)}</li>" for b in bullets) + "</ul>")
+            bullets.clear()
+
+    for line in md.splitlines():
+        if line.startswith("|"):
+            if not set(line) <= set("|-: "):
+                rows.append(line.strip("|").split("|"))
+        elif line.startswith("- "):
+            bullets.append(line[2:])
+        else:
+            flush()
+            if line.strip():
+                out.append(f"<p>{html.escape(line)}</p>")
+    flush()
+    return "".join(out)

@@ -1,0 +1,197 @@
+"""The paper's tables from a suite's cells: methods x tasks, composer x weighting, ablation
+deltas, data scaling. Every number carries its episode count and a 95% interval: Wilson
+for one task's pooled episodes (a bootstrap of 2 all-failed episodes would claim [0, 0]),
+a bootstrap for averages over tasks and for deltas. Failed and missing cells are marked,
+so a partial run still gives a table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
+from msgbench.suite.plan import Plan
+from msgbench.suite.schema import Method
+
+ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "ode_steps", "eta",
+                    "normalise_weights", "particles")
+
+
+def multi_object(task: str) -> bool:
+    """The paper's split: a multi-object task has a skill that involves two objects."""
+    from msgbench.tasks.registry import get_task
+    from msgbench.tasks.spec import EE_FRAME
+
+    return any(len([f for f in s.frames if f != EE_FRAME]) >= 2 for s in get_task(task).skills)
+
+
+@dataclasses.dataclass
+class Stat:
+    """A success rate over seeds (and tasks): mean, std over seeds, bootstrap interval, episodes."""
+
+    mean: float
+    lo: float
+    hi: float
+    std: float
+    episodes: int
+    seeds: int
+    failed: int = 0
+    missing: int = 0
+
+    def text(self, with_std: bool = True) -> str:
+        if self.episodes == 0:
+            return "failed" if self.failed else "–"
+        s = f"{self.mean:.2f}"
+        if with_std and self.seeds > 1:
+            s += f" ± {self.std:.2f}"
+        s += f" [{self.lo:.2f}, {self.hi:.2f}] (n={self.episodes})"
+        if self.failed or self.missing:
+            s += " *"
+        return s
+
+
+class Results:
+    """A suite's cells with their episodes, grouped the ways the tables need."""
+
+    def __init__(self, plan: Plan, suite_dir: Path):
+        self.plan, self.suite_dir = plan, Path(suite_dir)
+        self.table = collect_table(suite_dir, plan)
+        self.methods = {c.method.label(): c.method for c in plan.cells}
+        self.episodes: dict[str, np.ndarray] = {}
+        for key, status in zip(self.table["key"], self.table["status"]):
+            if status == DONE:
+                ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
+                self.episodes[key] = ep["success"].to_numpy(dtype=float)
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(dict.fromkeys(self.table["task"]))
+
+    @property
+    def demo_counts(self) -> list[int]:
+        return sorted(set(int(n) for n in self.table["demos"]))
+
+    def stat(self, method: str, tasks: list[str], demos: int) -> Stat:
+        rows = self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
+                          & (self.table["demos"] == demos)]
+        groups, per_seed, n = [], [], 0
+        for task in tasks:
+            t = rows[rows["task"] == task]
+            seeds = [self.episodes[k] for k in t["key"] if k in self.episodes]
+            if seeds:
+                groups.append(seeds)
+                n += sum(len(e) for e in seeds)
+        for seed in sorted(set(rows["seed"])):  # the std over seeds of the task-averaged rate
+            s = rows[rows["seed"] == seed]
+            rates = [self.episodes[k].mean() for k in s["key"] if k in self.episodes]
+            if len(rates) == len(tasks):
+                per_seed.append(np.mean(rates))
+        mean, lo, hi = bootstrap_mean_ci(groups)
+        if len(groups) == 1:  # one task: a binomial interval, which stays honest at small n
+            pooled = np.concatenate(groups[0])
+            lo, hi = wilson_interval(int(pooled.sum()), len(pooled))
+        return Stat(mean, lo, hi, float(np.std(per_seed)) if len(per_seed) > 1 else 0.0, n, len(per_seed),
+                    failed=int((rows["status"] == FAILED).sum()),
+                    missing=int((~rows["status"].isin([DONE, FAILED])).sum()))
+
+
+def main_table(r: Results, demos: int) -> pd.DataFrame:
+    """Methods x tasks (Tab. I), plus single-/multi-object and overall averages."""
+    tasks = r.tasks
+    groups = {"single-object avg": [t for t in tasks if not multi_object(t)],
+              "multi-object avg": [t for t in tasks if multi_object(t)]}
+    out = {}
+    for label in r.methods:
+        row = {t: r.stat(label, [t], demos).text() for t in tasks}
+        for name, ts in groups.items():
+            if ts and len(tasks) > 1:
+                row[name] = r.stat(label, ts, demos).text(with_std=False)
+        if len(tasks) > 1:
+            row["all tasks"] = r.stat(label, tasks, demos).text(with_std=False)
+        out[label] = row
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def _default_msg(m: Method) -> bool:
+    if not m.is_msg:
+        return False
+    d = Method(composer=m.composer, weighting=m.weighting)
+    return all(getattr(m, f) == getattr(d, f) for f in ABLATION_OPTIONS) and not m.name
+
+
+def composer_weighting_table(r: Results, demos: int) -> pd.DataFrame | None:
+    """Weighting x composer (Tab. II), each averaged over the suite's tasks."""
+    ms = [m for m in r.methods.values() if _default_msg(m)]
+    composers = list(dict.fromkeys(m.composer for m in ms))
+    weightings = list(dict.fromkeys(m.weighting for m in ms))
+    if len(composers) * len(weightings) < 2:
+        return None
+    out = {w: {c: r.stat(Method(composer=c, weighting=w).label(), r.tasks, demos).text(with_std=False)
+               if Method(composer=c, weighting=w).label() in r.methods else "" for c in composers}
+           for w in weightings}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def ablation_base(m: Method) -> Method | None:
+    """The method an ablation is measured against: the same composer and weighting with
+    every option at its default. As in the paper's Tab. III, "MCMC-matched steps" is
+    flow composition with more steps, so it is measured against flow."""
+    if not m.is_msg:
+        return None
+    composer = "flow" if m.composer == "mcmc_matched_steps" else m.composer
+    base = Method(composer=composer, weighting=m.weighting)
+    return None if base.label() == m.model_copy(update={"name": None}).label() else base
+
+
+def ablation_table(r: Results, demos: int) -> pd.DataFrame | None:
+    """Ablation deltas: success minus the base method's, per task, with bootstrap intervals."""
+    rows = {}
+    for label, m in r.methods.items():
+        base = ablation_base(m)
+        if base is None or base.label() not in r.methods:
+            continue
+        row = {}
+        for task in r.tasks:
+            a, b = r.stat(label, [task], demos), r.stat(base.label(), [task], demos)
+            row[task] = _delta_text(r, label, base.label(), task, demos) if a.episodes and b.episodes else "–"
+        rows[f"{label} vs {base.label()}"] = row
+    return pd.DataFrame.from_dict(rows, orient="index") if rows else None
+
+
+def _delta_text(r: Results, a: str, b: str, task: str, demos: int, n_boot: int = 2000) -> str:
+    def episodes(label):
+        t = r.table
+        keys = t[(t["method"] == label) & (t["task"] == task) & (t["demos"] == demos)]["key"]
+        return [r.episodes[k] for k in keys if k in r.episodes]
+
+    ea, eb = episodes(a), episodes(b)
+    rng = np.random.default_rng(0)
+    boot = lambda es: np.mean([e[rng.integers(0, len(e), (n_boot, len(e)))].mean(1) for e in es], 0)  # noqa: E731
+    d = boot(ea) - boot(eb)
+    point = np.mean([e.mean() for e in ea]) - np.mean([e.mean() for e in eb])
+    return f"{point:+.2f} [{np.quantile(d, 0.025):+.2f}, {np.quantile(d, 0.975):+.2f}]"
+
+
+def scaling_data(r: Results) -> pd.DataFrame:
+    """Success vs demo count per (task, method): the data-scaling figure's points."""
+    rows = []
+    for task in r.tasks:
+        for label in r.methods:
+            for n in r.demo_counts:
+                s = r.stat(label, [task], n)
+                if s.episodes:
+                    rows.append(dict(task=task, method=label, demos=n, success=s.mean, lo=s.lo, hi=s.hi,
+                                     episodes=s.episodes))
+    return pd.DataFrame(rows)
+
+
+def problem_cells(r: Results) -> pd.DataFrame:
+    t = r.table[r.table["status"] != DONE]
+    err = t["error"].fillna("").map(lambda e: (e.strip().splitlines() or [""])[-1][:160])
+    return pd.DataFrame({"task": t["task"], "demos": t["demos"], "seed": t["seed"], "method": t["method"],
+                         "status": t["status"], "error": err})
