@@ -4,8 +4,9 @@
 setup:
 	bash scripts/setup.sh
 
+# The report is written even when a cell failed; the exit status is the run's.
 run: setup
-	.venv/bin/msgbench doctor
+	.venv/bin/msgbench run suites/smoke.yaml; status=$$?; .venv/bin/msgbench report smoke && exit $$status
 
 test: setup
 	.venv/bin/python -m pytest -q

@@ -50,7 +50,10 @@ def _init_ray(workers: int, address: str | None) -> None:
 
 
 def _error_text(e: BaseException) -> str:
-    return str(e).strip() or repr(e)
+    """The remote traceback as plain text (Ray colours it for terminals)."""
+    import re
+
+    return re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip() or repr(e)
 
 
 class _Driver:
@@ -224,7 +227,8 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     demo_keys = {c.demos.key for c in todo}
     bar = _Progress(console, dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells)),
                     skipped, progress)
-    log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads)
+    log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads,
+        address=address)
     _init_ray(workers, address)
     done = failed = 0
     try:

@@ -133,7 +133,9 @@ def load_suite(path: str | Path, overrides: dict[str, Any] | None = None) -> Sui
     data, lines = _resolve_extends(path)
     for k, v in (overrides or {}).items():
         data[k] = _merge(data.get(k) or {}, v) if isinstance(v, dict) else v
-    data["methods"], origin = _expand_methods(data.get("methods"))
+    origin: dict[int, Loc] = {}
+    if "methods" in data:
+        data["methods"], origin = _expand_methods(data["methods"])
     try:
         return Suite.model_validate(data)
     except ValidationError as e:

@@ -192,9 +192,9 @@ class Suite(Strict):
         seen_opts: dict[str, int] = {}
         for i, m in enumerate(self.methods):
             opts = m.model_copy(update={"name": None}).label()  # the options alone
-            for seen, key, what in ((seen_label, m.label(), "name"), (seen_opts, opts, "options")):
+            for seen, key, what in ((seen_opts, opts, "options"), (seen_label, m.label(), "name")):
                 if key in seen:
-                    raise ValueError(f"methods {seen[key]} and {i} have the same {what} ({key}); "
+                    raise ValueError(f"methods[{seen[key]}] and methods[{i}] have the same {what} ({key}); "
                                      "remove one, or change it")
                 seen[key] = i
         names = [t.name for t in self.tasks]

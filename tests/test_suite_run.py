@@ -1,0 +1,207 @@
+"""A real suite end to end on Ray: kill -9 mid-run and resume, results layout, stream
+sharing from the cache records, a failing cell, the report, and a separate Ray head."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from msgbench.run.results import read_events
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+
+REPO = Path(__file__).resolve().parents[1]
+MSGBENCH = [sys.executable, "-m", "msgbench.cli"]
+
+
+def _env(cache: Path) -> dict:
+    return {**os.environ, "MSGBENCH_CACHE": str(cache), "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def _run(args, cache, timeout=600, check=True):
+    proc = subprocess.run([*MSGBENCH, *args], cwd=REPO, env=_env(cache), capture_output=True, text=True,
+                          timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"msgbench {' '.join(args)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def _kill_group(proc: subprocess.Popen, sig=signal.SIGKILL) -> None:
+    """End the process we started and everything in its session (its local Ray)."""
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+    proc.wait(timeout=60)
+
+
+@pytest.fixture(scope="module")
+def ci_run(tmp_path_factory, demo_cache):
+    """suites/ci.yaml, killed with SIGKILL once its first cell is written, then rerun to the end."""
+    results = tmp_path_factory.mktemp("results")
+    suite_dir = results / "ci"
+    first = subprocess.Popen([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(results), "--no-progress"],
+                             cwd=REPO, env=_env(demo_cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+    deadline = time.time() + 420
+    try:
+        while time.time() < deadline:
+            if any(e["event"] == "cell_done" for e in read_events(suite_dir)):
+                break
+            if first.poll() is not None:
+                raise AssertionError(f"the first run ended early:\n{first.stdout.read().decode()}")
+            time.sleep(0.5)
+        else:
+            raise AssertionError("no cell finished within 420 s")
+    finally:
+        _kill_group(first)
+    before = read_events(suite_dir)
+    mtimes = {p: p.stat().st_mtime_ns for p in (suite_dir / "cells").rglob("*") if p.is_file()}
+    second = _run(["run", "suites/ci.yaml", "--results", str(results), "--no-progress"], demo_cache)
+    return dict(results=results, dir=suite_dir, cache=demo_cache, before=before, mtimes=mtimes,
+                after=read_events(suite_dir), output=second.stdout)
+
+
+def _finished(events, kind):
+    return {e["key"] for e in events if e["event"] == kind}
+
+
+def test_resume_after_kill_redoes_nothing_that_finished(ci_run):
+    before, after = ci_run["before"], ci_run["after"]
+    runs = list(dict.fromkeys(e["run"] for e in after))
+    assert len(runs) == 2
+    second = [e for e in after if e["run"] == runs[1]]
+    done_cells = _finished(before, "cell_done")
+    assert done_cells, "the kill came before any cell finished"
+    assert done_cells.isdisjoint(_finished(second, "cell_done"))
+    assert _finished(before, "stream_trained").isdisjoint(_finished(second, "stream_trained"))
+    assert _finished(before, "demos_recorded").isdisjoint(_finished(second, "demos_recorded"))
+    for path, mtime in ci_run["mtimes"].items():  # finished files were not rewritten
+        assert path.stat().st_mtime_ns == mtime, path
+    # and the second run finished the rest
+    assert len(_finished(before, "cell_done") | _finished(second, "cell_done")) == 4
+
+
+def test_results_layout_and_episodes(ci_run):
+    d = ci_run["dir"]
+    cells = sorted((d / "cells").iterdir())
+    assert len(cells) == 4
+    for cell in cells:
+        spec = json.loads((cell / "spec.json").read_text())
+        metrics = json.loads((cell / "metrics.json").read_text())
+        ep = pd.read_parquet(cell / "episodes.parquet")
+        assert list(ep["seed"]) == [10000, 10001]  # evaluation seeds, disjoint from demo seeds 0..2
+        assert ep["success"].dtype == bool and (ep["steps"] <= 24).all() and (ep["steps"] > 0).all()
+        assert metrics["successes"] == int(ep["success"].sum()) and metrics["episodes"] == 2
+        assert metrics["ci95"][0] <= metrics["success"] <= metrics["ci95"][1]
+        assert spec["key"] == cell.name == metrics["key"]
+        assert len(list((cell / "traces").glob("*.rrd"))) == 1  # the suite traces the first episode
+    table = pd.read_parquet(d / "table.parquet")
+    assert len(table) == 4 and set(table["status"]) == {"done"}
+    assert set(table["method"]) == {"object_frame", "msg:ensemble:exponential", "msg:flow:logvar_2d",
+                                    "msg:ensemble:particle_2d+K=4"}
+
+
+def test_each_stream_trained_once_and_shared(ci_run):
+    events = ci_run["after"]
+    trained = [e["key"] for e in events if e["event"] == "stream_trained"]
+    cached = {e["key"] for e in events if e["event"] == "stream_cached"}
+    assert len(trained) == len(set(trained)) == 4  # PickCube's 4 MSG streams, each trained once
+    used = {}
+    for cell in (ci_run["dir"] / "cells").iterdir():
+        for skill in json.loads((cell / "metrics.json").read_text())["streams"]:
+            for key in skill:
+                used[key] = used.get(key, 0) + 1
+    assert set(used) == set(trained)
+    assert sum(used.values()) == 2 + 3 * 4  # object_frame uses 2, each MSG method all 4
+    assert cached >= set(trained)  # the resumed run reused what the killed one trained
+    paths = {e["path"] for e in events if e["event"] == "stream_trained"}
+    assert all(Path(p).is_file() and str(ci_run["cache"]) in p for p in paths)
+
+
+def test_status_reads_the_files(ci_run):
+    proc = _run(["status", "suites/ci.yaml", "--results", str(ci_run["results"])], ci_run["cache"])
+    assert "4 done, 0 failed, 0 to run" in proc.stdout
+
+
+def test_report_structure(ci_run, tmp_path):
+    proc = _run(["report", "ci", "--results", str(ci_run["results"]), "--out", str(tmp_path)], ci_run["cache"])
+    md, html = (tmp_path / "ci.md").read_text(), (tmp_path / "ci.html").read_text()
+    assert str(tmp_path / "ci.md") in proc.stdout
+    for section in ("## Run", "## Methods x tasks (3 demos)", "## Composer x weighting",
+                    "## Stream weights vs progress"):
+        assert section in md
+    for label in ("object_frame", "msg:ensemble:exponential", "msg:flow:logvar_2d"):
+        assert f"| {label} |" in md
+    assert "(n=2)" in md and "8 episodes in all" in md
+    assert (tmp_path / "ci_files" / "success_3.png").stat().st_size > 5000
+    assert (tmp_path / "ci_files" / "weights_PickCube.png").is_file()
+    assert html.count("data:image/png;base64,") >= 2 and "<table>" in html
+    assert 'src="http' not in html  # self-contained
+
+
+def test_failing_cell_is_recorded_and_the_suite_completes(ci_run, tmp_path):
+    """A real bad option: a robot ManiSkill does not have. Its task's demos fail (after
+    a retry); its cells are recorded as failed with the error; the other task completes."""
+    suite = tmp_path / "bad.yaml"
+    suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
+name: bad
+tasks: [PickCube, {{name: PushCube, env_kwargs: {{robot_uids: no_such_robot}}}}]
+methods: [object_frame]
+traces: {{episodes: 0}}
+""")
+    proc = _run(["run", str(suite), "--results", str(tmp_path), "--no-progress"], ci_run["cache"], check=False)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    table = pd.read_parquet(tmp_path / "bad" / "table.parquet").set_index("task")
+    assert table.loc["PickCube", "status"] == "done"
+    assert table.loc["PushCube", "status"] == "failed"
+    failed = next((tmp_path / "bad" / "cells").glob("*/failed.json"))
+    rec = json.loads(failed.read_text())
+    assert "no_such_robot" in rec["error"] and 'File "' in rec["error"]  # the error and its traceback
+    assert "\x1b[" not in rec["error"]
+    events = read_events(tmp_path / "bad")
+    assert any(e["event"] == "demos_failed" for e in events)
+    _run(["report", "bad", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])
+    md = (tmp_path / "rep" / "bad.md").read_text()
+    assert "## Failed and missing cells" in md and "failed" in md
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_run_on_a_separate_ray_head(ci_run, tmp_path):
+    """`ray start --head` on 127.0.0.1, a tiny suite with --address, then the head is stopped."""
+    port = _free_port()
+    ray_bin = Path(sys.executable).parent / "ray"
+    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}",
+                             "--node-ip-address=127.0.0.1", "--num-cpus=1", "--include-dashboard=false",
+                             "--disable-usage-stats"], cwd=REPO, env=_env(ci_run["cache"]),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        suite = tmp_path / "head.yaml"
+        suite.write_text(f"extends: {REPO / 'suites' / 'ci.yaml'}\nname: head\nmethods: [object_frame]\n"
+                         "eval: {episodes: 1}\ntraces: {episodes: 0}\n")
+        deadline = time.time() + 90
+        while True:  # wait for the head to accept drivers
+            proc = _run(["run", str(suite), "--results", str(tmp_path), "--no-progress",
+                         "--address", f"127.0.0.1:{port}"], ci_run["cache"], check=False, timeout=300)
+            if proc.returncode == 0 or time.time() > deadline:
+                break
+            time.sleep(3)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        events = read_events(tmp_path / "head")
+        assert [e["event"] for e in events].count("cell_done") == 1
+        start = next(e for e in events if e["event"] == "run_start")
+        assert start["address"] == f"127.0.0.1:{port}"
+    finally:
+        _kill_group(head, signal.SIGTERM)

@@ -1,0 +1,180 @@
+"""Suite files: validation errors a user can act on, grids, extends, and content keys."""
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from msgbench.cli import app
+from msgbench.suite import SuiteError, load_suite
+from msgbench.suite.plan import make_plan
+
+GOOD = """\
+name: t
+tasks: [PickCube]
+demos: [5]
+methods:
+  - object_frame
+  - msg:ensemble:exponential
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "s.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+# (suite text, substrings the message must hold: the field, the line, what is allowed)
+MALFORMED = {
+    "unknown task": (GOOD.replace("[PickCube]", "[PickCub]"),
+                     ["s.yaml:2:", "tasks[0].name", "unknown task 'PickCub'", "StackCube"]),
+    "unknown weighting": (GOOD.replace("msg:ensemble:exponential", "msg:ensemble:expo"),
+                          ["s.yaml:6:", "methods[1].weighting", "'exponential'", "got 'expo'"]),
+    "unknown composer in a grid": (GOOD + "  - grid: {composer: [ensemble, flw], weighting: [linear]}\n",
+                                   ["s.yaml:7:", "methods[2].grid.composer", "'mcmc'", "got 'flw'"]),
+    "wrong type": (GOOD + "  - {composer: mcmc, weighting: linear, mcmc_steps: many}\n",
+                   ["s.yaml:7:", "methods[2].mcmc_steps", "valid integer", "got 'many'"]),
+    "zero particles": (GOOD + "  - {composer: flow, weighting: particle_2d, particles: 0}\n",
+                       ["methods[2].particles", "greater than or equal to 1", "got 0"]),
+    "one particle for a particle weighting": (
+        GOOD + "  - {composer: flow, weighting: particle_6d, particles: 1}\n",
+        ["methods[2]", "needs particles >= 2"]),
+    "zero demos": (GOOD.replace("[5]", "[0]"), ["s.yaml:3:", "demos", "must be >= 1"]),
+    "name outside results": (GOOD.replace("name: t", "name: ../x"),
+                             ["s.yaml:1:", "name", "plain folder name", "'../x'"]),
+    "unknown field": (GOOD + "eval: {episodes: 3, episdoes: 4}\n", ["eval.episdoes", "Extra inputs"]),
+    "zero episodes": (GOOD + "eval: {episodes: 0}\n", ["eval.episodes", "greater than or equal to 1"]),
+    "baseline and composer": (GOOD + "  - {baseline: global, composer: flow, weighting: linear}\n",
+                              ["methods[2]", "either a baseline or an MSG composition"]),
+    "unknown baseline": (GOOD.replace("- object_frame", "- objectframe"),
+                         ["methods[0].baseline", "'object_frame'", "got 'objectframe'"]),
+    "composer without weighting": (GOOD + "  - {composer: flow}\n", ["methods[2]", "needs a weighting"]),
+    "same method twice": (GOOD + "  - {composer: ensemble, weighting: exponential}\n",
+                          ["same options", "msg:ensemble:exponential"]),
+    "missing methods": ("name: t\ntasks: [PickCube]\ndemos: [5]\n", ["methods", "Field required"]),
+    "negative seed": (GOOD + "seeds: [-1]\n", ["seeds", "must be >= 0"]),
+    "not yaml": ("name: [t\n", ["s.yaml:", "not valid YAML"]),
+    "not a mapping": ("- a\n- b\n", ["a suite is a mapping"]),
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+def test_malformed_suite_names_file_line_and_field(tmp_path, case):
+    text, expected = MALFORMED[case]
+    path = write(tmp_path, text)
+    with pytest.raises(SuiteError) as e:
+        load_suite(path)
+    msg = str(e.value)
+    assert str(path) in msg
+    for part in expected:
+        assert part in msg, f"{case}: {part!r} not in {msg!r}"
+
+
+def test_validate_exits_2_without_traceback(tmp_path):
+    path = write(tmp_path, MALFORMED["unknown weighting"][0])
+    result = CliRunner().invoke(app, ["validate", str(path)])
+    assert result.exit_code == 2
+    out = result.output + (result.stderr if result.stderr_bytes is not None else "")
+    assert "methods[1].weighting" in out and "Traceback" not in out
+
+
+def test_validate_json_counts(tmp_path):
+    path = write(tmp_path, GOOD + "seeds: [0, 1]\neval: {episodes: 3}\n")
+    result = CliRunner().invoke(app, ["validate", str(path), "--json", "--results", str(tmp_path / "r")])
+    assert result.exit_code == 0, result.output
+    got = json.loads(result.stdout)
+    assert set(got) == {"cells", "streams_to_train", "episodes"}
+    assert got["cells"] == 4 and got["episodes"] == 12
+    # object_frame's two streams are MSG streams: 4 per seed, 2 seeds (the test cache is empty)
+    assert got["streams_to_train"] <= 8
+
+
+def test_extends_merges_and_overrides(tmp_path):
+    write(tmp_path, GOOD + "eval: {episodes: 7, max_steps: 50}\ntrain: {steps: 100}\n", "base.yaml")
+    child = write(tmp_path, "extends: base.yaml\nname: child\neval: {episodes: 3}\ndemos: [5, 10]\n", "c.yaml")
+    s = load_suite(child)
+    assert s.name == "child" and s.demos == [5, 10]
+    assert s.eval.episodes == 3 and s.eval.max_steps == 50  # mappings merge, scalars replace
+    assert s.train.steps == 100 and [m.label() for m in s.methods] == ["object_frame", "msg:ensemble:exponential"]
+
+
+def test_extends_cycle_is_an_error(tmp_path):
+    write(tmp_path, "extends: b.yaml\n" + GOOD, "a.yaml")
+    write(tmp_path, "extends: a.yaml\n" + GOOD, "b.yaml")
+    with pytest.raises(SuiteError, match="extends itself"):
+        load_suite(tmp_path / "a.yaml")
+
+
+def test_shipped_suites_expand_to_the_paper_tables():
+    ablation = make_plan(load_suite("suites/ablation.yaml"))
+    grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.conditioning
+            and m.sample_matching and m.composer in ("ensemble", "flow", "mcmc")]
+    assert len(grid) == 24  # Tab. II: 3 composers x 8 weightings
+    assert len(ablation.suite.methods) == 60 and len(ablation.cells) == 5 * 3 * 60
+    main = make_plan(load_suite("suites/main.yaml"))
+    assert len(main.cells) == 11 * 3 * 7
+    for name in ("smoke", "ci", "scaling"):
+        assert make_plan(load_suite(f"suites/{name}.yaml")).cells
+
+
+def test_tab2_variants_share_each_stream():
+    """The 24 method variants of Tab. II on one (task, demos, seed) need each stream once."""
+    text = GOOD.replace("  - object_frame\n  - msg:ensemble:exponential\n", "") + textwrap.dedent("""\
+          - grid:
+              composer: [ensemble, flow, mcmc]
+              weighting: [constant, threshold, linear, exponential, logvar_6d, logvar_2d, particle_6d, particle_2d]
+          - object_frame
+          - start_frame
+        """)
+    s = load_suite(write(Path(pytest.importorskip("tempfile").mkdtemp()), text))
+    plan = make_plan(s)
+    assert len(plan.cells) == 26
+    assert len(plan.stream_jobs) == 4  # PickCube: (EE, cube) and (cube, goal)
+    used = {j.id for c in plan.cells for skill in c.streams for j in skill}
+    assert used == set(plan.stream_jobs)
+
+
+def _one(text: str, tmp_path: Path, **kw):
+    return make_plan(load_suite(write(tmp_path, text), kw or None)).cells
+
+
+def test_cell_keys_are_stable_and_sensitive_to_exactly_their_options(tmp_path):
+    base = GOOD + "  - {composer: flow, weighting: linear, name: mine}\n"
+    a = _one(base, tmp_path)
+    assert [c.key for c in a] == [c.key for c in _one(base, tmp_path)]  # stable
+    # a label or traces change nothing
+    renamed = _one(base.replace("name: mine", "name: other") + "traces: {episodes: 3}\n", tmp_path)
+    assert [c.key for c in renamed] == [c.key for c in a]
+    # episodes, split, seeds, demo count and composition options each change the cell
+    for change in ("eval: {episodes: 9}\n", "eval: {split: val}\n", "seeds: [3]\n"):
+        assert {c.key for c in _one(base + change, tmp_path)}.isdisjoint({c.key for c in a}), change
+    odes = _one(base.replace("name: mine", "name: mine, ode_steps: 5"), tmp_path)
+    assert odes[2].key != a[2].key and odes[0].key == a[0].key
+
+
+def test_stream_keys_change_with_training_options_only(tmp_path):
+    def streams(text):
+        return {j.id: j for j in make_plan(load_suite(write(tmp_path, text))).stream_jobs.values()}
+
+    base = streams(GOOD)
+    composition = streams(GOOD + "  - {composer: mcmc, weighting: particle_2d, particles: 4, ode_steps: 3}\n")
+    assert set(composition) == set(base)  # composition options train nothing new
+    for change in ("train: {steps: 10}\n", "demos: [6]\n", "seeds: [1]\n", "model: {horizon: 8}\n"):
+        assert set(streams(GOOD.replace("demos: [5]\n", "") + ("" if "demos" in change else "demos: [5]\n")
+                           + change)).isdisjoint(base), change
+    prior = streams(GOOD + "  - {composer: flow, weighting: linear, prior: standard}\n")
+    assert len(set(prior) - set(base)) == 4  # the prior ablation trains its own streams
+
+
+def test_plan_stream_paths_are_the_stream_cache_paths(tmp_path):
+    """A stream trained by `msgbench train` or a benchmark is the same file a suite uses."""
+    from msgbench.data.demos import DemoSet
+    from msgbench.policy.store import stream_path
+
+    plan = make_plan(load_suite(write(tmp_path, GOOD)))
+    job = next(iter(plan.stream_jobs.values()))
+    fake = DemoSet(task="PickCube", key=job.demos.key, path=tmp_path, demos=[], meta={})
+    assert job.path(None, tmp_path) == stream_path(fake, job.choice, job.cfg, job.train, tmp_path)
