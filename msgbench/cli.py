@@ -266,15 +266,22 @@ def run(
 @app.command()
 def status(
     suite: str = typer.Argument(..., help="suite file or name"),
+    tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (as given to run)"),
+    seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds (as given to run)"),
+    episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
     results: Path = RESULTS_OPTION,
 ) -> None:
-    """Progress of a suite, read from its results files alone (no Ray, no simulator)."""
+    """Progress of a suite, read from its results files alone (no Ray, no simulator).
+
+    Give the same --tasks/--seeds/--episodes as to `msgbench run`: episodes are part of
+    a cell's key, so a 20-episode run is not progress on a 30-episode suite.
+    """
     from rich.console import Console
 
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
 
-    s = _suite_or_exit(suite, results)
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
     print_status(make_plan(s), results / s.name, Console())
 
 

@@ -205,3 +205,27 @@ def test_run_on_a_separate_ray_head(ci_run, tmp_path):
         assert start["address"] == f"127.0.0.1:{port}"
     finally:
         _kill_group(head, signal.SIGTERM)
+
+
+def test_ctrl_c_cancels_cleanly(ci_run, tmp_path):
+    """SIGINT mid-run: exit 130 with a resume hint, the interruption recorded, no cell half-written."""
+    proc = subprocess.Popen([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(tmp_path), "--no-progress"],
+                            cwd=REPO, env=_env(ci_run["cache"]), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while not any(e["event"] == "run_start" for e in read_events(tmp_path / "ci")):
+            assert time.time() < deadline and proc.poll() is None
+            time.sleep(0.2)
+        time.sleep(8)  # Ray is up and the first cells are running
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            _kill_group(proc)
+    assert proc.returncode == 130, out
+    assert "rerun the same command to resume" in out
+    assert any(e["event"] == "run_interrupted" for e in read_events(tmp_path / "ci"))
+    for cell in (tmp_path / "ci" / "cells").glob("*"):
+        assert (cell / "metrics.json").is_file()  # a cell folder exists only once complete
+    assert not list((tmp_path / "ci" / "cells").glob(".*.tmp-*"))  # no temporary folder left behind
