@@ -52,6 +52,23 @@ install_vulkan() {
   log "Vulkan: installed mesa-vulkan-drivers $(dpkg-query -W -f='${Version}' mesa-vulkan-drivers)"
 }
 
+install_browser() {
+  # Debian's headless chromium runs the viewer's browser test (tests/test_viz.py).
+  if command -v chromium >/dev/null 2>&1; then
+    log "browser: chromium present"
+    return
+  fi
+  if ! command -v apt-get >/dev/null 2>&1; then
+    log "browser: no apt-get here; install chromium yourself, or the viewer's browser test is skipped"
+    return
+  fi
+  local sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends chromium >/dev/null
+  log "browser: installed chromium $(dpkg-query -W -f='${Version}' chromium)"
+}
+
 install_python() {
   if [ ! -x "$VENV/bin/python" ]; then
     log "creating $VENV"
@@ -75,4 +92,5 @@ install_python() {
 }
 
 install_vulkan
+install_browser
 install_python

@@ -140,9 +140,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
         for i, seed in enumerate(cell.eval_seeds):
             traced = i < cell.trace_episodes
             cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                                max_steps=ev["max_steps"])
-            if traced and hasattr(cfg, "record_objects"):
-                cfg.record_objects = True
+                                max_steps=ev["max_steps"], record_objects=traced, record_chunks=traced)
             ep = run_episode(spec, env, policy, seed, cfg)
             rows.append(dict(episode=i, seed=seed, success=bool(ep.success), steps=int(ep.steps),
                              wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))

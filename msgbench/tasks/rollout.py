@@ -14,7 +14,7 @@ from typing import Any, Protocol
 import torch
 
 import msgbench.geometry as g
-from msgbench.policy.api import Policy
+from msgbench.policy.api import Chunk, Policy
 from msgbench.tasks.env import root_pose, tcp_pose
 from msgbench.tasks.motion import DTYPE, GRIPPER_OPEN
 from msgbench.tasks.spec import EE_FRAME, TaskSpec
@@ -57,6 +57,8 @@ class RolloutConfig:
     skill_timeouts: Sequence[int] | None = None
     stop_on_success: bool = True
     max_steps: int | None = None
+    record_objects: bool = False  # traces: world poses of the skills' frames at every step
+    record_chunks: bool = False  # traces: every predicted chunk (poses, gripper, progress)
 
     def __post_init__(self) -> None:
         if self.frames not in FRAME_RULES:
@@ -76,6 +78,10 @@ class Episode:
         trajectory: (steps + 1, 7) executed world TCP poses.
         gripper: (steps,) executed gripper commands. skill: (steps,) skill id per step.
         calls: step index of each policy call. diagnostics: each call's Chunk.diagnostics.
+        objects: with ``record_objects``, frame name -> (steps + 1, 7) world poses of the
+            frames the skills use, read through the spec's frame readers; else None.
+        chunks: with ``record_chunks``, each call's Chunk (poses (B, T_p, 7), gripper and
+            progress (B, T_p); its diagnostics stay in ``diagnostics``); else None.
     """
 
     seed: int
@@ -88,6 +94,8 @@ class Episode:
     skill: torch.Tensor
     calls: list[int]
     diagnostics: list[dict[str, Any]]
+    objects: dict[str, torch.Tensor] | None = None
+    chunks: list[Chunk] | None = None
 
     def summary(self) -> dict[str, Any]:
         return dict(seed=self.seed, success=self.success, steps=self.steps,
@@ -123,6 +131,8 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
     grip = torch.full((B,), GRIPPER_OPEN, dtype=DTYPE)
     success = torch.zeros(B, dtype=torch.bool)
     traj, grips, skills, calls, diags, timeouts = [ee], [], [], [], [], []
+    objects = {n: [spec.frames[n](env).to(DTYPE)] for n in names} if config.record_objects else None
+    chunks = [] if config.record_chunks else None
     steps, ended = 0, False
     last = spec.n_skills - 1
     while steps < max_steps and not (config.stop_on_success and bool(success.all())):
@@ -131,6 +141,8 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
         chunk = policy.predict(ee, dict(held), grip, skill=skill.clone())
         calls.append(steps)
         diags.append(chunk.diagnostics)
+        if chunks is not None:
+            chunks.append(dataclasses.replace(chunk, diagnostics={}))
         n_exec = min(config.exec_horizon, chunk.poses.shape[1], max_steps - steps)
         # one batched conversion per chunk, not per step
         actions = g.pose_to_ee_action(chunk.poses[:, :n_exec].to(DTYPE), root[:, None],
@@ -142,6 +154,9 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
             skill_clock += 1
             ee = tcp_pose(env)
             traj.append(ee)
+            if objects is not None:
+                for name, poses in objects.items():
+                    poses.append(spec.frames[name](env).to(DTYPE))
             grips.append(grip)
             skills.append(skill.clone())
             success |= torch.as_tensor(info["success"]).reshape(B).bool()
@@ -172,4 +187,6 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
         gripper=torch.stack(grips, -1)[0] if grips else torch.zeros(0),
         skill=torch.stack(skills, -1)[0] if skills else torch.zeros(0, dtype=torch.long),
         calls=calls, diagnostics=diags,
+        objects=None if objects is None else {n: torch.stack(p, 1)[0] for n, p in objects.items()},
+        chunks=chunks,
     )

@@ -1,0 +1,279 @@
+"""Traces and viewers on a real PickCube episode: Rerun files read back, the viser viewer
+scrubbed, a headless-browser screenshot, and the weight-schedule figure."""
+
+import socket
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+
+from msgbench.viz.browser import find_chromium, screenshot
+from msgbench.viz.schedules import demo_weights, plot_weight_schedules
+
+SEED = 10_000
+MAX_STEPS, SWITCH_AT = 48, 24  # the skill timeout moves the episode into its second skill
+PARTICLES = 4
+
+
+@pytest.fixture(scope="module")
+def recorded(pick_demos, demo_cache, tmp_path_factory):
+    """Real episodes of one trained stream set: flow + particle_2d and flow + logvar_2d
+    recorded into one cell folder, an object-frame single-stream policy recorded apart, and
+    a short episode with the default (non-recording) config. Streams: tiny MLPs, 200 steps
+    on 3 demos."""
+    from msgbench.compose.policy import MSGPolicy
+    from msgbench.policy.baselines import msg_streams
+    from msgbench.policy.network import NetConfig
+    from msgbench.policy.single import SingleStreamPolicy
+    from msgbench.policy.store import get_stream, stream_path
+    from msgbench.policy.stream import StreamConfig
+    from msgbench.policy.train import TrainConfig
+    from msgbench.tasks.env import make_env
+    from msgbench.tasks.registry import get_task
+    from msgbench.tasks.rollout import RolloutConfig, run_episode
+    from msgbench.viz.record import record_episode
+
+    torch.set_num_threads(1)
+    spec = get_task("PickCube")
+    cfg = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), logvar_dims=2)
+    train = TrainConfig(steps=200, batch=64)
+    choices = [c for skill in msg_streams(spec) for c in skill]
+    models = {c: get_stream(pick_demos, c, cfg, train, root=demo_cache)[0] for c in choices}
+    skills = [[models[c] for c in skill] for skill in msg_streams(spec)]
+    starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in pick_demos.demos])
+    cell = tmp_path_factory.mktemp("cell")
+    rollout = RolloutConfig(max_steps=MAX_STEPS, skill_timeouts=[SWITCH_AT, MAX_STEPS],
+                            record_objects=True, record_chunks=True)
+    env = make_env(spec)
+    try:
+        env.reset(seed=SEED)
+        start_cube = spec.frames["cube"](env)[0].clone()
+        out = {}
+        for weighting, k in (("particle_2d", PARTICLES), ("logvar_2d", 1)):
+            policy = MSGPolicy(skills, "flow", weighting, particles=k, start_poses=starts, seed=0)
+            ep = run_episode(spec, env, policy, SEED, rollout)
+            path = record_episode(ep, spec, cell / weighting / f"ep_{SEED}.rrd",
+                                  meta={"composer": "flow", "weighting": weighting})
+            out[weighting] = (ep, path)
+        plain = run_episode(spec, env, MSGPolicy(skills, "flow", "exponential"), SEED, RolloutConfig(max_steps=8))
+        single = run_episode(spec, env, SingleStreamPolicy([s[1] for s in skills]), SEED, rollout)  # object frame
+        single_path = record_episode(single, spec, tmp_path_factory.mktemp("single") / "ep.rrd",
+                                     stream_labels=[["cube"], ["goal"]])
+    finally:
+        env.close()
+    checkpoints = [stream_path(pick_demos, c, cfg, train, root=demo_cache) for c in choices]
+    return {"spec": spec, "cell": cell, "episodes": out, "start_cube": start_cube, "plain": plain,
+            "single": single_path, "checkpoints": checkpoints}
+
+
+def _read_rrd(path):
+    """Entity path -> {column: values}, over every non-static chunk, sorted by step."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the default blueprint
+    rows: dict[str, list[dict]] = {}
+    for chunk in reader.stream().collect().stream().to_chunks():
+        if chunk.is_static:
+            continue
+        cols = chunk.to_record_batch().to_pydict()
+        n = chunk.num_rows
+        rows.setdefault(chunk.entity_path, []).extend({k: v[i] for k, v in cols.items()} for i in range(n))
+    out = {}
+    for entity, rs in rows.items():
+        rs.sort(key=lambda r: r["step"])
+        out[entity] = {k: [r.get(k) for r in rs] for k in rs[0]}
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_recording_reads_back_with_every_entity_timeline_and_normalised_weights(recorded):
+    from msgbench.viz.trace import EpisodeTrace
+
+    ep, path = recorded["episodes"]["particle_2d"]
+    S, calls = ep.steps, np.asarray(ep.calls)
+    assert S == MAX_STEPS and ep.skill[SWITCH_AT - 1] == 0 and ep.skill[SWITCH_AT] == 1
+    # the opt-in object frames: (steps + 1, 7), starting where the reset put them
+    assert set(ep.objects) == {"cube", "goal"} and ep.objects["cube"].shape == (S + 1, 7)
+    assert torch.allclose(ep.objects["cube"][0], recorded["start_cube"].to(ep.objects["cube"].dtype))
+    assert recorded["plain"].objects is None and recorded["plain"].chunks is None  # default unchanged
+
+    data = _read_rrd(path)
+    skill_calls = {"grasp": calls[calls < SWITCH_AT], "carry": calls[calls >= SWITCH_AT]}
+    expected = {"/world/ee", "/world/objects/cube", "/world/objects/goal", "/world/trajectory",
+                "/world/chunk/composed", "/progress/predicted", "/skill", "/gripper", "/success"}
+    for skill, labels in (("grasp", ("EE", "cube")), ("carry", ("cube", "goal"))):
+        for label in labels:
+            expected |= {f"/world/chunk/streams/{skill}/{label}", f"/world/chunk/particles/{skill}/{label}"}
+            expected |= {f"/weights/{g}/{skill}/{label}" for g in ("position", "rotation", "gripper")}
+    assert expected <= set(data), sorted(expected - set(data))
+
+    ee = data["/world/ee"]
+    assert ee["step"] == list(range(S + 1)) and ee["chunk"][-1] == len(calls) - 1
+    want = ep.trajectory[:, :3].numpy()
+    assert np.allclose(np.array([t[0] for t in ee["Transform3D:translation"]]), want, atol=1e-6)
+    w, x, y, z = ep.trajectory[5, 3:].tolist()
+    assert np.allclose(ee["Transform3D:quaternion"][5][0], [x, y, z, w], atol=1e-6)  # Rerun's xyzw
+    assert data["/world/objects/cube"]["step"] == list(range(S + 1))
+    assert len(data["/world/trajectory"]["LineStrips3D:strips"][-1][0]) == S + 1  # the whole path at the end
+    assert data["/world/chunk/composed"]["chunk"] == list(range(len(calls)))
+    assert len(data["/world/chunk/particles/grasp/EE"]["Points3D:positions"][0]) == PARTICLES * 16
+    assert data["/skill"]["Scalars:scalars"][SWITCH_AT] == [1.0] and data["/success"]["step"] == [S]
+
+    trace = EpisodeTrace.load(path)
+    for skill, at in skill_calls.items():
+        labels = trace.labels(trace.skill_names.index(skill))
+        for g in ("position", "rotation", "gripper"):
+            per_stream = [data[f"/weights/{g}/{skill}/{label}"] for label in labels]
+            assert [s["step"] for s in per_stream] == [list(at)] * 2
+            total = np.sum([[v[0] for v in s["Scalars:scalars"]] for s in per_stream], axis=0)
+            assert np.allclose(total, 1.0, atol=1e-6), total
+    # the progress timeline: skill + composed progress at the weights' element, in thousandths
+    prog = ep.chunks[1].progress[0, int(calls[2] - calls[1]) - 1].item()
+    assert data["/weights/position/grasp/EE"]["progress"][1] == round(1000 * prog)
+    first_carry = int(np.searchsorted(calls, SWITCH_AT))
+    assert data["/weights/position/carry/cube"]["progress"][0] >= 1000
+    assert np.allclose(trace.weights[first_carry], ep.diagnostics[first_carry]["weights_chunk"][0, :, 7].numpy())
+
+    # a single-stream policy: one stream per skill, weight 1, its sample is the executed chunk
+    single = _read_rrd(recorded["single"])
+    assert "/world/chunk/particles/grasp/cube" not in single and "/weights/position/grasp/EE" not in single
+    assert {v[0] for v in single["/weights/position/grasp/cube"]["Scalars:scalars"]} == {1.0}
+    assert single["/weights/rotation/carry/goal"]["step"][0] == SWITCH_AT
+    one = EpisodeTrace.load(recorded["single"])
+    assert one.labels(0) == ["cube"] and set(one.n_streams) == {1}
+    assert np.allclose(one.stream_samples[:, 0], one.composed)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_viewer_serves_the_episodes_and_the_slider_moves_the_scene(recorded):
+    from msgbench.viz.trace import find_traces
+    from msgbench.viz.viewer import _segments, serve
+
+    viewer = serve(recorded["cell"])
+    port = viewer.server.get_port()
+    try:
+        assert viewer.url == f"http://127.0.0.1:{port}" and len(viewer.episodes) == 2
+        assert viewer.episodes == find_traces(recorded["cell"])
+        with urllib.request.urlopen(viewer.url, timeout=10) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+        viewer.select(viewer.episodes.index(find_traces(recorded["cell"] / "particle_2d")[0]))
+        ep = recorded["episodes"]["particle_2d"][0]
+        names = {"/world/ee", "/world/objects/cube", "/world/objects/goal", "/world/trajectory",
+                 "/world/chunk/composed", "/world/chunk/streams/grasp/EE", "/world/chunk/streams/carry/goal",
+                 "/world/chunk/particles/grasp/cube"}
+        assert names <= set(viewer.nodes)
+        assert np.allclose(viewer.nodes["/world/ee"].position, ep.trajectory[0, :3].numpy(), atol=1e-6)
+        step = SWITCH_AT + 5
+        viewer.slider.value = step  # what a client's slider does
+        assert np.allclose(viewer.nodes["/world/ee"].position, ep.trajectory[step, :3].numpy(), atol=1e-6)
+        assert np.allclose(viewer.nodes["/world/ee"].wxyz, ep.trajectory[step, 3:].numpy(), atol=1e-6)
+        assert np.allclose(viewer.nodes["/world/objects/cube"].position, ep.objects["cube"][step, :3].numpy(),
+                           atol=1e-6)
+        c = viewer.trace.call_at(step)
+        assert ep.calls[c] <= step < ep.calls[c] + 8
+        composed = ep.chunks[c].poses[0, :, :3].numpy()
+        assert np.allclose(viewer.nodes["/world/chunk/composed"].points, _segments(composed), atol=1e-5)
+        assert viewer.nodes["/world/chunk/streams/carry/goal"].visible
+        assert not viewer.nodes["/world/chunk/streams/grasp/EE"].visible  # the other skill's streams hide
+        viewer.toggles["carry/goal"].value = False
+        assert not viewer.nodes["/world/chunk/streams/carry/goal"].visible
+        assert not viewer.nodes["/world/chunk/particles/carry/goal"].visible
+        viewer.picker.value = viewer.picker.options[1 - viewer.episodes.index(find_traces(recorded["cell"] / "particle_2d")[0])]
+        assert viewer.trace.meta["weighting"] == "logvar_2d" and viewer.slider.value == 0
+        assert "/world/chunk/particles/grasp/cube" not in viewer.nodes  # K=1: no particles
+    finally:
+        viewer.stop()
+    with pytest.raises(ConnectionRefusedError):  # nothing listens there any more
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    with socket.socket() as s:  # and a new server can take the port (closed connections may linger in TIME_WAIT)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+
+
+def _rgb(path):
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB")).astype(int)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.skipif(find_chromium() is None, reason="Debian's chromium is not installed (scripts/setup.sh installs it)")
+def test_browser_renders_the_recorded_episode(recorded, tmp_path):
+    import viser
+
+    from msgbench.viz.style import STREAM_COLORS
+    from msgbench.viz.viewer import serve
+
+    viewer = serve(recorded["episodes"]["particle_2d"][1])  # one episode, by its .rrd
+    try:
+        viewer.slider.value = SWITCH_AT + 5  # in the carry skill: cube and goal streams
+        shot = _rgb(screenshot(viewer.url, tmp_path / "viewer.png", ready_text="source weight per call"))
+    finally:
+        viewer.stop()
+    empty = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        blank = _rgb(screenshot(f"http://127.0.0.1:{empty.get_port()}", tmp_path / "empty.png",
+                                ready_text="Connected"))
+    finally:
+        empty.stop()
+    assert shot.shape == blank.shape == (800, 1280, 3)
+    changed = (np.abs(shot - blank).max(-1) > 40).mean()
+    assert changed > 0.02, changed  # fraction of pixels that differ clearly (the page is mostly white)
+    region = (slice(200, 740), slice(60, 900))  # the 3D canvas: below the browser's notice, left of the panel
+    for colour in STREAM_COLORS[:2]:  # the two streams' samples and particles, in their own colours
+        near = [int((np.abs(img[region] - np.array(colour)).max(-1) < 40).sum()) for img in (blank, shot)]
+        assert near[0] == 0 and near[1] > 200, (colour, near)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_weight_schedule_figure_from_recorded_traces(recorded, tmp_path):
+    from PIL import Image
+
+    from msgbench.viz.schedules import demo_targets_from_checkpoints, trace_weights
+    from msgbench.viz.trace import EpisodeTrace
+
+    traces = {w: [path] for w, (_, path) in recorded["episodes"].items()}
+    df = trace_weights(traces["logvar_2d"])
+    trace = EpisodeTrace.load(traces["logvar_2d"][0])
+    assert len(df) == 3 * int((trace.n_streams >= 2).sum())
+    first = df[(df["call"] == 0) & (df["group"] == "rotation")]["weight"].item()
+    assert first == pytest.approx(trace.group_weights()[0, 0, 1])
+    targets = demo_targets_from_checkpoints(recorded["checkpoints"], ["grasp", "carry"])
+    assert list(targets) == ["grasp", "carry"] and all(len(t) == 2 and t[0].shape == (10, 6) for t in targets.values())
+    full = plot_weight_schedules(tmp_path / "full.png", traces=traces, demo_targets=targets, title="PickCube")
+    bare = plot_weight_schedules(tmp_path / "bare.png", traces={})
+    a = np.asarray(Image.open(full).convert("L")).astype(int)
+    b = np.asarray(Image.open(bare).convert("L")).astype(int)
+    assert a.shape == b.shape and a.shape[0] > 300 and a.shape[1] > 1000
+    quarter = a.shape[1] // 4
+    for panel in (1, 2, 3):  # (b), (c) and (d) hold data instead of "no traces"
+        cols = slice(panel * quarter + 40, (panel + 1) * quarter - 10)
+        assert (np.abs(a[60:, cols] - b[60:, cols]) > 60).mean() > 0.005, panel
+
+
+def test_demo_variance_weights_match_the_precision_ratio():
+    # position variances 0.01 and 0.04 m^2 -> source weight (1/0.01) / (1/0.01 + 1/0.04) = 0.8
+    src = np.log(np.array([[0.01, 0.01, 0.01, 0.1, 0.1, 0.1]]))
+    tgt = np.log(np.array([[0.04, 0.04, 0.04, 0.1, 0.1, 0.1]]))
+    assert np.allclose(demo_weights([src, tgt]), [[0.8, 0.5]])
+    grouped = np.log(np.array([[0.03, 0.2]])), np.log(np.array([[0.01, 0.2]]))
+    assert np.allclose(demo_weights(grouped), [[0.25, 0.5]])
+
+
+def test_schedule_figure_without_data_says_so(tmp_path):
+    from PIL import Image
+
+    out = plot_weight_schedules(tmp_path / "none.png", traces={"logvar_2d": []}, title="empty")
+    img = np.asarray(Image.open(out).convert("L")).astype(int)
+    h, quarter = img.shape[0], img.shape[1] // 4
+    assert h > 300 and (img[60:, 40:quarter] < 128).mean() > 0.01  # panel (a): the five schedules
+    for panel in (1, 2, 3):  # the rest: only a grey note in the middle, "no demo targets" / "no traces"
+        centre = img[h // 2 - 20: h // 2 + 20, panel * quarter + 60: (panel + 1) * quarter - 60]
+        inner = img[80: h - 80, panel * quarter + 60: (panel + 1) * quarter - 60]
+        assert (centre < 160).sum() > 20 and (inner < 160).sum() == (centre < 160).sum(), panel
