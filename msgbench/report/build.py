@@ -55,7 +55,8 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         f"- training: {_budget(s)}\n"
         "- success is ManiSkill's own `info[\"success\"]`. Each entry: mean [95% interval] "
         "(n = episodes behind it): Wilson for one task, bootstrap (episodes resampled within seeds) for "
-        "averages over tasks and for deltas; ± is the std over seeds where there are several. "
+        "averages over tasks (Wilson where every episode agrees) and for deltas; ± is the std over seeds "
+        "where there are several. "
         "`*` marks an entry with failed or missing cells, `–` one with no finished cell.")
     out = [("Run", intro, [])]
     for n in r.demo_counts:

@@ -70,7 +70,9 @@ class Results:
 
     @property
     def tasks(self) -> list[str]:
-        return list(dict.fromkeys(self.table["task"]))
+        """In the suite's order."""
+        present = set(self.table["task"])
+        return [t.name for t in self.plan.suite.tasks if t.name in present]
 
     @property
     def demo_counts(self) -> list[int]:
@@ -92,8 +94,10 @@ class Results:
             if len(rates) == len(tasks):
                 per_seed.append(np.mean(rates))
         mean, lo, hi = bootstrap_mean_ci(groups)
-        if len(groups) == 1:  # one task: a binomial interval, which stays honest at small n
-            pooled = np.concatenate(groups[0])
+        pooled = np.concatenate([e for g in groups for e in g]) if groups else np.zeros(0)
+        if len(groups) == 1 or (len(pooled) and pooled.min() == pooled.max()):
+            # one task, or every episode alike (where a bootstrap collapses to a point):
+            # a binomial interval, which stays honest at small n
             lo, hi = wilson_interval(int(pooled.sum()), len(pooled))
         return Stat(mean, lo, hi, float(np.std(per_seed)) if len(per_seed) > 1 else 0.0, n, len(per_seed),
                     failed=int((rows["status"] == FAILED).sum()),
@@ -111,7 +115,7 @@ def main_table(r: Results, demos: int) -> pd.DataFrame:
         for name, ts in groups.items():
             if ts and len(tasks) > 1:
                 row[name] = r.stat(label, ts, demos).text(with_std=False)
-        if len(tasks) > 1:
+        if all(groups.values()):  # both kinds present: the overall average says something new
             row["all tasks"] = r.stat(label, tasks, demos).text(with_std=False)
         out[label] = row
     return pd.DataFrame.from_dict(out, orient="index")
