@@ -2,7 +2,7 @@
 # Two tasks, 5 demos, short training, 10 episodes a cell, traces of the first 2 episodes.
 name: smoke
 description: >-
-  Smoke run: PickCube and StackCube, 5 demos, short training (400 steps a stream); a baseline,
+  Smoke run: PickCube and StackCube, 5 demos, short training (800 steps a stream; full runs use 1500); a baseline,
   the MSG ensemble with the exponential schedule, and logvar and particle weightings.
 tasks: [PickCube, StackCube]
 demos: [5]
@@ -13,7 +13,7 @@ methods:
   - msg:ensemble:logvar_2d
   - {composer: ensemble, weighting: particle_2d, particles: 8}
 train:
-  steps: 400
+  steps: 800
 eval:
   episodes: 10
 traces:
