@@ -157,10 +157,10 @@ class _Driver:
             self.stream_ref[ident] = self.ray.put(blob)
             self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
                      skill=job.choice.skill, frame=job.choice.frame, **info)
-        else:
-            m = write_cell(self.suite_dir, ident, out, seconds)
+        else:  # the worker's own time; ``waited`` adds the time queued behind other tasks
+            m = write_cell(self.suite_dir, ident, out, out.get("seconds", seconds))
             self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
-                     success=m["success"], episodes=m["episodes"], seconds=seconds)
+                     success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds)
         return kind, ident, None
 
 

@@ -120,6 +120,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     from msgbench.tasks.rollout import RolloutConfig, run_episode
 
     _threads(threads)
+    t0 = time.perf_counter()
     spec = task_spec(cell.task)
     demos = local_demos(cell.demos, demo_files)
     streams = []
@@ -154,7 +155,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
                     traces.update(out[1])
     finally:
         env.close()
-    return dict(episodes=rows, traces=traces)
+    return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0)
 
 
 def episodes_parquet(rows: list[dict[str, Any]]) -> bytes:
