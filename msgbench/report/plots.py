@@ -87,7 +87,8 @@ def weight_schedules(r, figdir: Path) -> list[Path]:
         for cell in r.plan.cells:
             if cell.task.name != task or not cell.method.is_msg:
                 continue
-            found = find_traces(cell_dir(r.suite_dir, cell.key) / "traces")
+            folder = cell_dir(r.suite_dir, cell.key) / "traces"
+            found = find_traces(folder) if folder.is_dir() else []
             if found:
                 traces.setdefault(cell.method.weighting, []).extend(found)
             if not checkpoints:

@@ -1,0 +1,110 @@
+"""The report's numbers against known answers, on a results folder written through the
+runner's own writers with chosen episode outcomes (no simulator: this checks the
+tables' arithmetic, marking and layout; the end-to-end run is in test_suite_run)."""
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from msgbench.report.build import write_report
+from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.report.tables import Results, ablation_table, main_table, scaling_data
+from msgbench.run.results import write_cell, write_failure
+from msgbench.suite import load_suite
+from msgbench.suite.plan import make_plan
+
+SUITE = """\
+name: fake
+tasks: [PickCube, OpenDrawer]
+demos: [5, 10]
+seeds: [0, 1]
+methods:
+  - object_frame
+  - msg:flow:exponential
+  - {composer: flow, weighting: exponential, sample_matching: false}
+eval: {episodes: 10}
+"""
+
+
+def rate(cell) -> float:
+    """The chosen success rate of each cell: known answers for every table."""
+    base = {"object_frame": 0.2, "msg:flow:exponential": 0.6,
+            "msg:flow:exponential+sample_matching=False": 0.3}[cell.method.label()]
+    return base + 0.1 * cell.seed + (0.1 if cell.n_demos == 10 else 0.0) - (0.1 if cell.task.name == "OpenDrawer" else 0)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fake")
+    path = root / "fake.yaml"
+    path.write_text(textwrap.dedent(SUITE))
+    suite = load_suite(path)
+    plan = make_plan(suite)
+    suite_dir = root / "results" / "fake"
+    for i, cell in enumerate(plan.cells):
+        if cell.task.name == "OpenDrawer" and cell.method.baseline and cell.seed == 1 and cell.n_demos == 5:
+            write_failure(suite_dir, cell, "evaluate", "Traceback ...\nValueError: a real error")
+            continue
+        if i == len(plan.cells) - 1:
+            continue  # one cell never ran: missing
+        wins = round(rate(cell) * 10)
+        rows = [dict(episode=k, seed=s, success=k < wins, steps=50, wall_time=1.0, skill_timeouts=[])
+                for k, s in enumerate(cell.eval_seeds)]
+        write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    return suite, plan, suite_dir, root
+
+
+def test_main_table_means_std_and_marks(results):
+    suite, plan, suite_dir, _ = results
+    r = Results(plan, suite_dir)
+    s = r.stat("msg:flow:exponential", ["PickCube"], 5)
+    assert s.mean == pytest.approx(0.65) and s.std == pytest.approx(0.05)  # seeds 0.6 and 0.7
+    assert s.episodes == 20 and (s.lo, s.hi) == pytest.approx(wilson_interval(13, 20))
+    both = r.stat("msg:flow:exponential", ["PickCube", "OpenDrawer"], 5)
+    assert both.mean == pytest.approx((0.65 + 0.55) / 2) and both.episodes == 40
+    failed = r.stat("object_frame", ["OpenDrawer"], 5)
+    assert failed.failed == 1 and failed.episodes == 10 and failed.text().endswith("*")
+    table = main_table(r, 5)
+    assert list(table.columns) == ["PickCube", "OpenDrawer", "single-object avg", "multi-object avg", "all tasks"]
+    assert table.loc["msg:flow:exponential", "PickCube"].startswith("0.65 ± 0.05 [")
+
+
+def test_ablation_delta_against_its_base(results):
+    suite, plan, suite_dir, _ = results
+    r = Results(plan, suite_dir)
+    table = ablation_table(r, 10)
+    row = table.loc["msg:flow:exponential+sample_matching=False vs msg:flow:exponential"]
+    assert row["PickCube"].startswith("-0.30 [")  # 0.45 - 0.75, every seed alike
+    lo, hi = (float(x) for x in row["PickCube"].split("[")[1].rstrip("]").split(","))
+    assert lo < -0.30 < hi and hi - lo < 0.7  # 20 episodes a side: a wide but bounded interval
+
+
+def test_scaling_points(results):
+    suite, plan, suite_dir, _ = results
+    df = scaling_data(Results(plan, suite_dir))
+    pick = df[(df["task"] == "PickCube") & (df["method"] == "object_frame")].set_index("demos")
+    assert pick.loc[5, "success"] == pytest.approx(0.25) and pick.loc[10, "success"] == pytest.approx(0.35)
+
+
+def test_report_files(results):
+    suite, plan, suite_dir, root = results
+    md_path, html_path = write_report(suite, suite_dir, root / "reports")
+    md, html = md_path.read_text(), html_path.read_text()
+    for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)", "## Ablation deltas (10 demos)",
+                    "## Data scaling", "## Failed and missing cells"):
+        assert section in md, section
+    assert "ValueError: a real error" in md and "missing" in md
+    assert (root / "reports" / "fake_files" / "scaling.png").stat().st_size > 5000
+    assert html.count("data:image/png;base64,") >= 3
+
+
+def test_bootstrap_interval_covers_the_mean_and_shrinks():
+    rng = np.random.default_rng(1)
+    small = [[rng.random(10) < 0.5] for _ in range(2)]
+    large = [[rng.random(400) < 0.5] for _ in range(2)]
+    m1, lo1, hi1 = bootstrap_mean_ci(small)
+    m2, lo2, hi2 = bootstrap_mean_ci(large)
+    assert lo1 <= m1 <= hi1 and lo2 <= m2 <= hi2
+    assert (hi2 - lo2) < (hi1 - lo1) / 3
+    assert abs(m2 - 0.5) < 0.06
