@@ -32,6 +32,16 @@ from msgbench.policy.units import Normalizer
 D = torch.float64
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One torch thread, as in the benchmarks: on the shared 2-core machine two threads per
+    process made small ops up to 20x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def gaussian_field(m, s, c, *, logvar=None, progress=None):
     """Exact FM field of N(m, s) per velocity dim [x,y,z, rx,ry,rz, g] from prior N(0, c^2)."""
     m, s, c = (torch.as_tensor(a, dtype=D).expand(7) for a in (m, s, c))
@@ -425,3 +435,114 @@ def test_flow_composition_finds_a_common_mode_where_the_ensemble_does_not():
     # flow composition pulls samples to the shared mode (+1 of A, 0.8 of B); MCMC reinforces it
     assert near["flow"] > near["ensemble"] + 0.1
     assert near["mcmc"] > near["flow"]
+
+
+# ------------------------------------------------------------------ fused vs reference
+def test_kernels_match_geometry():
+    from msgbench.compose import kernels as k
+    from msgbench.compose.reference import weighted_state_mean
+    from msgbench.policy.flow import euler_step
+
+    gen0 = gen(20)
+    w = 2.0 * torch.randn(200, 3, generator=gen0, dtype=D)
+    w[:5] *= 1e-9  # tiny angles
+    w[5] = 0.0
+    w[6:12] *= (math.pi - 1e-6) / w[6:12].norm(dim=-1, keepdim=True)  # near pi
+    q, p = g.quat_exp(w), g.quat_exp(torch.randn(200, 3, generator=gen0, dtype=D))
+    q[::3] = -q[::3]  # both hemispheres
+    # the kernels are plain float64 arithmetic: equal to roma's results to rounding
+    assert torch.allclose(k.quat_exp(w), g.quat_exp(w), atol=1e-14)
+    assert torch.allclose(k.quat_mul(q, p), g.quat_mul(q, p), atol=1e-14)
+    assert torch.allclose(k.quat_log(q), g.quat_log(q), atol=1e-12)
+    assert torch.allclose((k.left_matrix(q) @ p[..., None])[..., 0], g.quat_mul(q, p), atol=1e-14)
+    a, b = random_pose(gen0, 200), random_pose(gen0, 200)
+    assert torch.allclose(k.to_local(a, b), g.to_local(a, b), atol=1e-14)
+    z = torch.cat([a, torch.randn(200, 1, generator=gen0, dtype=D)], -1)
+    v = torch.randn(200, 7, generator=gen0, dtype=D)
+    assert torch.allclose(k.euler(z, v, 0.3), euler_step(z, v, 0.3), atol=1e-14)
+    # per-dimension weighted means over F = 3 states, rotations spread up to ~pi
+    states = torch.cat([random_pose(gen0, 40 * 3).reshape(40, 3, 7), torch.randn(40, 3, 1, generator=gen0, dtype=D)], -1)
+    wts = torch.rand(40, 3, 7, generator=gen0, dtype=D)
+    ref, got = weighted_state_mean(states, wts), k.weighted_state_mean(states, wts)
+    assert torch.allclose(got[..., [0, 1, 2, 7]], ref[..., [0, 1, 2, 7]], atol=1e-12)
+    assert float(g.quat_angle(got[..., 3:7], ref[..., 3:7]).max()) < 1e-8
+
+
+def varying_field(m, s, c, lv, gen0):
+    """A Gaussian field whose progress and 6D logvar heads vary with the state, so that
+    schedule and logvar weights change along the flow."""
+    base = gaussian_field(m, s, c)
+    a = 0.5 * torch.randn(8, generator=gen0, dtype=D)
+
+    def field(z, t):
+        out = base(z, t)
+        prog = torch.sigmoid(z @ a.to(z.dtype) + 2 * t - 1)
+        return FieldOut(out.velocity, prog, lv + 0.3 * torch.tanh(z[..., :6]))
+
+    return field
+
+
+def random_streams(seed, B=2, F=2):
+    gen0 = gen(seed)
+    out = []
+    for f in range(F):
+        m = 0.3 * torch.randn(7, generator=gen0, dtype=D)
+        s = 0.01 + 0.1 * torch.rand(7, generator=gen0, dtype=D)
+        lv = torch.randn(6, generator=gen0, dtype=D)
+        norm = Normalizer(tuple((0.1 * torch.randn(3, generator=gen0)).tolist()), 0.3 + float(torch.rand(1, generator=gen0)))
+        field = varying_field(m, s, torch.tensor([0.5] * 3 + [0.3] * 3 + [0.5], dtype=D), lv, gen0)
+        out.append(FrameStream(field, random_pose(gen0, B), prior(B=B, T=3, pos=0.5, rot=0.3, grip=0.5), norm=norm))
+    return out
+
+
+def assert_same_result(a, b, *, atol, rot_atol):
+    assert a.nfe == b.nfe
+    for x, y in ((a.state, b.state), (a.stream_samples, b.stream_samples)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        assert torch.allclose(x[..., [0, 1, 2, 7]], y[..., [0, 1, 2, 7]], atol=atol), (x - y).abs().max()
+        assert float(g.quat_angle(x[..., 3:7], y[..., 3:7]).max()) < rot_atol
+    assert torch.allclose(a.weights.expand_as(b.weights), b.weights, atol=atol)
+    assert (a.progress is None) == (b.progress is None)
+    if a.progress is not None:
+        assert torch.allclose(a.progress, b.progress, atol=atol)
+
+
+WEIGHTINGS_UNDER_TEST = ["exponential", "linear", "logvar_6d", "logvar_2d", "particle_2d", "particle_6d", "fixed"]
+
+
+@pytest.mark.parametrize("composer", ["ensemble", "flow", "mcmc", "mcmc_matched_steps"])
+@pytest.mark.parametrize("weighting", WEIGHTINGS_UNDER_TEST)
+@pytest.mark.parametrize("matched", [True, False])
+def test_fused_composers_match_the_reference(composer, weighting, matched):
+    # float64 fields: both paths compute in float64, so they agree to rounding (1e-9)
+    w = torch.tensor([[0.2, 0.7], [0.8, 0.3]], dtype=D) if weighting == "fixed" else weighting
+    cfg = ComposeConfig(composer, steps=6, particles=4, mcmc_steps=2, eta=0.05, sample_matching=matched,
+                        keep_states=True)
+    streams = random_streams(30)
+    a = compose(streams, w, cfg, generator=gen(31), impl="fused")
+    b = compose(streams, w, cfg, generator=gen(31), impl="reference")
+    assert_same_result(a, b, atol=1e-9, rot_atol=1e-8)
+    assert len(a.states) == len(b.states)
+    for x, y in zip(a.states, b.states):
+        assert torch.allclose(x[..., :3], y[..., :3], atol=1e-9)
+    # and the comparison can fail: another seed gives another sample
+    c = compose(streams, w, cfg, generator=gen(32), impl="fused")
+    assert (c.state[..., :3] - b.state[..., :3]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference"])
+def test_ensemble_mean_across_pi(impl):
+    # Two streams whose samples turn +170 and -170 deg about z (20 deg apart across pi, the
+    # second on the other quaternion hemisphere): weights 0.75 / 0.25 give 175 deg, not 5 deg.
+    def turn(deg, sign):
+        q = g.quat_exp(torch.tensor([0.0, 0.0, math.radians(deg)], dtype=D))
+        return FrameStream(lambda z, t: FieldOut(torch.zeros(*z.shape[:-1], 7, dtype=D)), ident(),
+                           GaussianPrior(torch.cat([torch.zeros(3, dtype=D), sign * q, torch.zeros(1, dtype=D)])
+                                         .expand(1, 1, 8), 1e-9, 1e-9, 1e-9))
+    streams = [turn(170, 1.0), turn(-170, -1.0)]
+    # zero fields and a 1e-9 prior: each stream's sample is its prior mean, so only the mean acts;
+    # sample matching off so that each stream starts from its own prior
+    res = compose(streams, torch.tensor([0.75, 0.25], dtype=D), ComposeConfig("ensemble", steps=1, sample_matching=False),
+                  generator=gen(0), impl=impl)
+    expect = g.quat_exp(torch.tensor([0.0, 0.0, math.radians(175)], dtype=D))
+    assert float(g.quat_angle(res.state[0, 0, 0, 3:7], expect)) < 1e-6

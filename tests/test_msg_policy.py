@@ -12,6 +12,16 @@ from msgbench.policy.train import build_stream
 from tests.test_policy_parts import synthetic_samples
 
 DT = torch.float64
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One torch thread, as in the benchmarks: on the shared 2-core machine two threads per
+    process made small ops up to 20x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 CFG = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), var_bins=4)
 
 
@@ -142,3 +152,61 @@ def test_batched_particle_evaluation_matches_a_loop(kind):
             assert torch.allclose(batched.velocity[:, k:k + 1], single.velocity, atol=1e-5)
             assert torch.allclose(batched.logvar[:, k:k + 1], single.logvar, atol=1e-5)
             assert torch.allclose(batched.progress[:, k:k + 1], single.progress, atol=1e-5)
+
+
+@pytest.mark.parametrize("composer,weighting,particles", [
+    ("ensemble", "exponential", 1), ("flow", "logvar_6d", 1), ("mcmc", "linear", 1), ("flow", "particle_2d", 4)])
+def test_fused_path_matches_the_reference_on_trained_streams(composer, weighting, particles):
+    # The fused loop runs in the networks' float32, the reference in float64 around them:
+    # they agree to float32 rounding (1e-5 m, 1e-5 rad) and differ for another seed.
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
+    ee, frames = _frames()
+    starts = ee.expand(3, 7).clone()
+    kw = {"particles": particles, "start_poses": starts, "steps": 4, "mcmc_steps": 2, "seed": 5}
+    fused = MSGPolicy(skills, composer, weighting, **kw)
+    ref = MSGPolicy(skills, composer, weighting, impl="reference", **kw)
+    for _ in range(2):  # the second call conditions the particles on carried virtual poses
+        a = fused.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+        b = ref.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+        assert a.poses.dtype == b.poses.dtype == DT
+        assert torch.allclose(a.poses[..., :3], b.poses[..., :3], atol=1e-5), (a.poses - b.poses).abs().max()
+        assert float(g.quat_angle(a.poses[..., 3:], b.poses[..., 3:]).max()) < 1e-5
+        assert torch.allclose(a.progress, b.progress, atol=1e-5)
+        assert torch.allclose(a.diagnostics["weights_chunk"], b.diagnostics["weights_chunk"], atol=1e-5)
+        assert torch.allclose(a.diagnostics["stream_samples"], b.diagnostics["stream_samples"], atol=1e-5)
+    other = MSGPolicy(skills, composer, weighting, **{**kw, "seed": 6}).predict(
+        ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
+    assert (other.poses[..., :3] - b.poses[..., :3]).abs().max() > 1e-3
+
+
+def test_heads_alone_equal_the_full_forward():
+    model = _stream("cube", 0).eval()
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(3, 16, 8, generator=gen, dtype=DT)
+    z[..., 3:7] = z[..., 3:7] / z[..., 3:7].norm(dim=-1, keepdim=True)
+    cond = torch.randn(3, 10, generator=gen, dtype=DT)
+    with torch.no_grad():
+        full = model(z, torch.tensor(1.0), cond)
+        prog, lv = model.forward_heads(z, torch.tensor(1.0), cond)
+    assert torch.equal(prog, full.progress) and torch.equal(lv, full.logvar)
+
+
+def test_vmap_evaluation_equals_the_loop():
+    from msgbench.compose.batched import evaluate_fields
+    from msgbench.compose.streams import from_stream_model
+    from msgbench.policy.single import stream_inputs
+
+    models = [_stream("EE", 0).eval(), _stream("cube", 0, seed=1).eval()]
+    ee, frames = _frames()
+    streams = []
+    for m in models:
+        frame, ee_local, _ = stream_inputs(m, ee, frames)
+        streams.append(from_stream_model(m, frame, ee_local, torch.ones(1, dtype=DT)))
+    z = streams[0].sample_prior_world(3, torch.Generator().manual_seed(0))
+    zm = torch.stack([s.to_model(z) for s in streams], dim=-2).float()
+    with torch.no_grad():
+        loop = evaluate_fields(streams, zm, torch.tensor(0.3), "loop")
+        vmap = evaluate_fields(streams, zm, torch.tensor(0.3), "vmap")
+    for a, b in zip(loop, vmap):
+        assert a.shape == b.shape and torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(loop[0][..., 0, :], loop[0][..., 1, :])  # two different streams

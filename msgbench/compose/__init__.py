@@ -1,7 +1,9 @@
 """Inference-time composition of streams: composers (ensemble, flow, flow+MCMC) and weightings.
 
 See ``composers`` (what is sampled), ``weights`` (schedules, logvar, particle) and
-``streams`` (the world-frame view of one stream that every composer works on).
+``streams`` (the world-frame view of one stream that every composer works on). The maths
+is written twice: ``reference`` plainly, ``fused`` fast (``kernels``: quaternion ops for
+the hot loops; ``batched``: how the F networks are evaluated); the tests hold them equal.
 """
 
 from msgbench.compose.composers import (

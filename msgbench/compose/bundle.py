@@ -28,9 +28,9 @@ def save_policy(policy: MSGPolicy, path: Path) -> Path:
         if policy.start_poses is not None:
             save_file({"start_poses": policy.start_poses.contiguous()}, str(tmp / "start_poses.safetensors"))
         cfg = dataclasses.asdict(policy.cfg)
-        meta = dict(version=BUNDLE_VERSION, streams=files, weighting=policy.weighting.name,
-                    normalise_weights=policy.weighting.normalise, seed=policy.seed,
-                    exec_horizon=policy.exec_horizon, compose=cfg)
+        meta = {"version": BUNDLE_VERSION, "streams": files, "weighting": policy.weighting.name,
+                "normalise_weights": policy.weighting.normalise, "seed": policy.seed,
+                "exec_horizon": policy.exec_horizon, "compose": cfg}
         (tmp / "policy.json").write_text(json.dumps(meta, indent=2))
     return path
 

@@ -11,9 +11,11 @@ import dataclasses
 import torch
 
 import msgbench.geometry as g
+from msgbench.compose import kernels
 from msgbench.compose.composers import ComposeConfig, compose
 from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
+from msgbench.data.dataset import resolve_frame
 from msgbench.policy.api import Chunk
 from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs
 from msgbench.policy.stream import StreamModel
@@ -36,6 +38,15 @@ def check_skill_streams(skill: int, streams: list[StreamModel]) -> None:
         raise ValueError(f"skill {skill}: streams predict different horizons {sorted(horizons)}")
 
 
+def _stream_inputs(model: StreamModel, ee_pose: torch.Tensor, held: dict[str, torch.Tensor]):
+    """``policy.single.stream_inputs`` with the EE pose mapped by ``kernels`` (no validation:
+    the rollout's poses are unit), at every call: (B, 7) frame, (B, 7) EE in it, context."""
+    if model.cfg.context:
+        return stream_inputs(model, ee_pose, held)
+    frame = g.check_pose(resolve_frame(model.frame, held).to(ee_pose.dtype), "frame")
+    return frame, kernels.to_local(ee_pose, frame), None
+
+
 class MSGPolicy:
     """Multi-stream policy.
 
@@ -50,6 +61,8 @@ class MSGPolicy:
             particle population's virtual poses are drawn at each reset (K > 1).
         exec_horizon: T_a; each particle's virtual pose for the next call is its own
             composed chunk's element at index T_a.
+        impl: the composer implementation, "fused" or "reference" (``composers.IMPLS``);
+            the same maths, for measuring one against the other.
 
     A skill with one stream passes it straight through. The executed chunk is the lead
     particle's (particle 0), conditioned on the true EE pose; with K > 1 the others are
@@ -60,13 +73,13 @@ class MSGPolicy:
     def __init__(self, skills: list[list[StreamModel]], composer: str = "ensemble",
                  weighting: str = "exponential", *, steps: int = 10, normalise_weights: bool = True,
                  seed: int = 0, start_poses: torch.Tensor | None = None, exec_horizon: int = 8,
-                 **config):
+                 impl: str = "fused", **config):
         for k, streams in enumerate(skills):
             check_skill_streams(k, streams)
         self.skills = skills
         self.cfg = ComposeConfig(composer=composer, steps=steps, **config)
         self.weighting = make_weighting(weighting, normalise=normalise_weights)
-        self.seed = seed
+        self.seed, self.impl = seed, impl
         self.start_poses, self.exec_horizon = start_poses, exec_horizon
         self.virtual: torch.Tensor | None = None  # (B, K, 7) world virtual EE poses
         self.generator = torch.Generator()
@@ -81,7 +94,7 @@ class MSGPolicy:
         steps = cfg.pop("steps")
         return MSGPolicy(self.skills, cfg.pop("composer"), weighting or self.weighting,
                          steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed,
-                         start_poses=self.start_poses, exec_horizon=self.exec_horizon, **cfg)
+                         start_poses=self.start_poses, exec_horizon=self.exec_horizon, impl=self.impl, **cfg)
 
     def reset(self) -> None:
         self.generator.manual_seed(self.seed)
@@ -107,7 +120,7 @@ class MSGPolicy:
             virtual = self._virtual_poses(ee_pose)[rows] if self.cfg.particles > 1 else None
             streams = []
             for model in self.skills[k]:
-                frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
+                frame, ee_local, context = _stream_inputs(model, ee_pose[rows], held)
                 cond = None
                 if virtual is not None:  # per-particle conditions; the lead keeps the true pose
                     local_v = g.to_local(virtual, frame[:, None])
@@ -116,7 +129,7 @@ class MSGPolicy:
                     ctx_k = None if context is None else context[:, None].expand(-1, Kp, -1, -1).flatten(0, 1)
                     cond = model.condition(local_v.flatten(0, 1), grip_k, ctx_k).reshape(len(rows), Kp, -1)
                 streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond))
-            out = compose(streams, self.weighting, self.cfg, generator=self.generator)
+            out = compose(streams, self.weighting, self.cfg, generator=self.generator, impl=self.impl)
             if virtual is not None:
                 idx = min(self.exec_horizon, out.state.shape[2] - 1)
                 self.virtual[rows] = out.state[:, :, idx, :7]

@@ -29,10 +29,11 @@ from msgbench.policy.units import Normalizer
 
 @dataclasses.dataclass
 class FieldOut:
-    """A local field's output, model units: velocity (B, K, T, 7); progress (B, K, T) or None;
-    logvar (B, K, T, L) or None, L = 6 or 2."""
+    """A local field's output, model units: velocity (B, K, T, 7) (None from a heads-only
+    evaluation, ``ModelField.heads``); progress (B, K, T) or None; logvar (B, K, T, L) or
+    None, L = 6 or 2."""
 
-    velocity: torch.Tensor
+    velocity: torch.Tensor | None
     progress: torch.Tensor | None = None
     logvar: torch.Tensor | None = None
 
@@ -81,15 +82,19 @@ class FrameStream:
         prior: the stream's own prior (local model units).
         norm: the stream's position normaliser (shift, alpha); identity by default.
         name: for messages.
+        dtype: the dtype the field computes in (a network's parameters); the fused
+            composers run their loop in it. Default: the frame's.
     """
 
     def __init__(self, field: Callable[[torch.Tensor, torch.Tensor], FieldOut], frame: torch.Tensor,
-                 prior: GaussianPrior, *, norm: Normalizer | None = None, name: str = "stream"):
+                 prior: GaussianPrior, *, norm: Normalizer | None = None, name: str = "stream",
+                 dtype: torch.dtype | None = None):
         self.field, self.prior, self.name = field, prior, name
         self.frame = g.check_pose(frame, "frame")
         if self.frame.ndim != 2:
             raise ValueError(f"frame must be (B, 7), got {tuple(frame.shape)}")
         self.norm = norm or Normalizer((0.0, 0.0, 0.0), 1.0)
+        self.dtype = dtype or self.frame.dtype
 
     @property
     def _f(self) -> torch.Tensor:  # (B, 1, 1, 7): broadcasts over K, T
@@ -174,14 +179,34 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
             f"stream {model.name}: the {pc.kind!r} prior is not Gaussian; composition supports "
             "'pose' and 'standard' (the mixture MCMC approximation is not built yet)")
     base = model.condition(ee_local, grip_now, context) if cond is None else None
+    dtype = next(model.parameters()).dtype
+    return FrameStream(ModelField(model, base, cond), frame, prior, norm=model.norm, name=model.name, dtype=dtype)
 
-    def field(z: torch.Tensor, t: torch.Tensor) -> FieldOut:
-        Bz, K = z.shape[:2]
-        c = base[:, None].expand(Bz, K, base.shape[-1]) if cond is None else cond
-        out = model(z.reshape(Bz * K, *z.shape[2:]), t, c.reshape(Bz * K, -1))
-        shape = (Bz, K, z.shape[2])
-        return FieldOut(out.velocity.reshape(*shape, 7), out.progress.reshape(shape),
-                        out.logvar.reshape(*shape, -1))
 
-    return FrameStream(field, frame, prior, norm=model.norm, name=model.name)
+class ModelField:
+    """A StreamModel as a FrameStream field: ``(z (B, K, T, 8), t) -> FieldOut``, model units.
 
+    base: (B, D) one condition for all K particles, or cond: (B, K, D) per particle."""
+
+    def __init__(self, model, base: torch.Tensor | None, cond: torch.Tensor | None):
+        self.model, self.base, self.cond = model, base, cond
+        self._flat: dict = {}
+
+    def conditions(self, B: int, K: int) -> torch.Tensor:
+        """(B * K, D) network conditions (made once per shape: a composer asks at every step)."""
+        if (B, K) not in self._flat:
+            c = self.base[:, None].expand(B, K, self.base.shape[-1]) if self.cond is None else self.cond
+            self._flat[B, K] = c.reshape(B * K, -1)
+        return self._flat[B, K]
+
+    def __call__(self, z: torch.Tensor, t: torch.Tensor) -> FieldOut:
+        B, K, T = z.shape[:3]
+        out = self.model(z.reshape(B * K, T, z.shape[-1]), t, self.conditions(B, K))
+        return FieldOut(out.velocity.reshape(B, K, T, 7), out.progress.reshape(B, K, T),
+                        out.logvar.reshape(B, K, T, -1))
+
+    def heads(self, z: torch.Tensor, t: torch.Tensor) -> FieldOut:
+        """Progress and logvar only (velocity None): the model's heads without its velocity network."""
+        B, K, T = z.shape[:3]
+        prog, lv = self.model.forward_heads(z.reshape(B * K, T, z.shape[-1]), t, self.conditions(B, K))
+        return FieldOut(None, prog.reshape(B, K, T), lv.reshape(B, K, T, -1))

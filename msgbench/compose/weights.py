@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import torch
 
-import msgbench.geometry as g
+from msgbench.compose import kernels
 
 SCHEDULES: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "constant": lambda p: torch.full_like(p, 0.5),
@@ -122,11 +122,12 @@ def particle_variance(endpoints: torch.Tensor, dims: int, particle_dim: int = 1)
         raise ValueError(f"particle variance dims must be 6 or 2, got {dims}")
     pos = endpoints[..., :3]
     q = endpoints[..., 3:7]
-    # Karcher mean over K of each stream's rotations (uniform weights).
-    moved = endpoints[..., :7].movedim(particle_dim, -2)  # (B, T, F, K, 7)
-    ones = torch.ones(moved.shape[:-1], dtype=moved.dtype)
-    mean_q = g.weighted_pose_mean(moved, ones)[..., 3:].unsqueeze(particle_dim)  # (B, 1, T, F, 4)
-    rot = g.quat_log(g.quat_mul(g.quat_conj(mean_q), q))
+    # Karcher mean over K of each stream's rotations (uniform weights); called at every
+    # flow step under particle weightings, hence the kernels.
+    moved = q.movedim(particle_dim, -2)  # (B, T, F, K, 4)
+    uniform = moved.new_full((*moved.shape[:-1], 3), 1.0 / moved.shape[-2])
+    mean_q = kernels.karcher_mean(moved, uniform).unsqueeze(particle_dim)  # (B, 1, T, F, 4)
+    rot = kernels.quat_log(kernels.quat_mul(kernels.quat_conj(mean_q), q))
     var_p = pos.var(dim=particle_dim, unbiased=False, keepdim=True)
     var_r = rot.var(dim=particle_dim, unbiased=False, keepdim=True)
     if dims == 2:

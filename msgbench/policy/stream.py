@@ -147,6 +147,15 @@ class StreamModel(nn.Module):
         velocity = torch.cat([out[..., :3], omega, out[..., 6:7]], dim=-1)
         return StreamOutput(velocity=velocity, progress=torch.sigmoid(heads[..., 0]), logvar=heads[..., 1:])
 
+    def forward_heads(self, z: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward``'s progress (B, T) and logvar (B, T, L) alone, without the velocity
+        network: composers read only these at t = 1. Arguments as ``forward``."""
+        B = z.shape[0]
+        t = torch.as_tensor(t, dtype=torch.float32).expand(B) if torch.as_tensor(t).ndim == 0 else t
+        dt = next(self.net.parameters()).dtype
+        heads = self.heads(self.state_features(z).to(dt), t.to(dt), cond.to(dt)).to(z.dtype)
+        return torch.sigmoid(heads[..., 0]), heads[..., 1:]
+
     def prior_sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor,
                      generator: torch.Generator | None = None) -> torch.Tensor:
         """z0 (B, T, 8) in model units from this stream's own prior."""

@@ -1,0 +1,73 @@
+"""What to compose and what comes back: :class:`ComposeConfig` and :class:`ComposeResult`."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+COMPOSERS = ("ensemble", "flow", "mcmc", "mcmc_matched_steps")
+
+
+@dataclasses.dataclass(frozen=True)
+class ComposeConfig:
+    """How to compose.
+
+    Attributes:
+        composer: one of :data:`COMPOSERS`.
+        steps: Euler steps of the flow (N).
+        particles: K samples per call, batched in every stream evaluation.
+        sample_matching: one world z0 mapped into every frame (True), or independent
+            prior noise per stream (False).
+        mcmc_steps: M corrector steps per flow time (mcmc, mcmc_matched_steps).
+        eta: corrector step-size factor, ``h = eta * sigma_t^2``.
+        data_scale: c per group (pos m, rot rad, gripper) for sigma_t; None: the prior std.
+        final_heads: evaluate every stream once more at t=1 for progress (and the
+            weights of a final mean); costs F evaluations.
+        keep_states: return the intermediate world states.
+    """
+
+    composer: str = "flow"
+    steps: int = 10
+    particles: int = 1
+    sample_matching: bool = True
+    mcmc_steps: int = 3
+    eta: float = 0.01
+    data_scale: tuple[float, float, float] | None = None
+    final_heads: bool = True
+    keep_states: bool = False
+
+    def __post_init__(self) -> None:
+        if self.composer not in COMPOSERS:
+            raise ValueError(f"unknown composer {self.composer!r}; allowed: {', '.join(COMPOSERS)}")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"steps must be a positive int, got {self.steps!r}")
+        if not isinstance(self.particles, int) or self.particles < 1:
+            raise ValueError(f"particles must be a positive int, got {self.particles!r}")
+        if not isinstance(self.mcmc_steps, int) or self.mcmc_steps < 0:
+            raise ValueError(f"mcmc_steps must be an int >= 0, got {self.mcmc_steps!r}")
+        if not self.eta > 0:
+            raise ValueError(f"eta must be > 0, got {self.eta}")
+
+
+@dataclasses.dataclass
+class ComposeResult:
+    """The composed sample and diagnostics, world frame.
+
+    state: (B, K, T, 8) composed world states (particle 0 is the lead).
+    progress: (B, K, T) composed progress (mean over streams) at the output, or None.
+    weights: (B, K' in {1, K}, T, F, 7) the velocity weights of the last Euler step (flow,
+        mcmc) or of the final mean (ensemble, and flow/mcmc without sample matching).
+    stream_samples: (B, K, T, F, 8) each stream's own world sample (ensemble: its final
+        sample; flow/mcmc: its one-step endpoint estimate at the last step, or its own
+        final state without sample matching).
+    states: intermediate (B, K, T, F', 8) states if ``keep_states``.
+    nfe: network evaluations per stream.
+    """
+
+    state: torch.Tensor
+    progress: torch.Tensor | None
+    weights: torch.Tensor
+    stream_samples: torch.Tensor
+    states: list[torch.Tensor] | None
+    nfe: int
