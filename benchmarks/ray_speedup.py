@@ -1,12 +1,13 @@
 """Ray speed-up of a suite: ``--workers 2`` against ``--workers 1``, side by side in one run
 (not a test).
 
-    python benchmarks/ray_speedup.py [--suite suites/smoke.yaml] [--workers 1 2]
+    python benchmarks/ray_speedup.py [--suite suites/smoke.yaml] [--configs 1x2 1x1 2x1]
 
-Each configuration runs the whole suite from nothing (its own empty cache and results
-folder): demos, training and evaluation. The comparison is fair: with W workers on C
-cores each worker uses C // W torch threads, so one worker may use every core.
-Prints one JSON line per configuration, then the ratios.
+A configuration is WORKERSxTHREADS (torch threads per worker). Each runs the whole suite
+from nothing (its own empty cache and results folder): demos, training and evaluation.
+The comparison is fair: one worker may use every core's torch threads (1x2), and the
+one-thread single worker (1x1) is measured too. Prints one JSON line per configuration,
+then each one's speed-up over the first.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run(suite: str, workers: int) -> dict:
+def run(suite: str, workers: int, threads: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="msgbench-speedup-") as tmp:
         env = {**os.environ, "MSGBENCH_CACHE": f"{tmp}/cache", "MSGBENCH_NODE_CACHE": f"{tmp}/node",
                "RAY_USAGE_STATS_ENABLED": "0"}
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "msgbench.cli", "run", suite, "--workers", str(workers),
+                               "--threads", str(threads),
                                "--results", f"{tmp}/results", "--no-progress"], cwd=REPO, env=env,
                               capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -45,15 +47,17 @@ def run(suite: str, workers: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="suites/smoke.yaml")
-    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--configs", nargs="+", default=["1x2", "1x1", "2x1"], help="WORKERSxTHREADS")
     args = parser.parse_args()
     rows = []
-    for w in args.workers:
-        rows.append(run(args.suite, w))
+    for c in args.configs:
+        w, t = (int(x) for x in c.split("x"))
+        rows.append(run(args.suite, w, t))
         print(json.dumps(rows[-1]), flush=True)
-    base = rows[0]["wall_s"]
+    base = rows[0]
     for r in rows[1:]:
-        print(f"speed-up --workers {r['workers']} vs --workers {rows[0]['workers']}: {base / r['wall_s']:.2f}x")
+        print(f"{r['workers']}x{r['threads']} vs {base['workers']}x{base['threads']}: "
+              f"{base['wall_s'] / r['wall_s']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -226,6 +226,8 @@ def run(
     suite: str = typer.Argument(..., help="suite file, e.g. suites/smoke.yaml"),
     workers: int = typer.Option(None, "--workers", min=1, help="local Ray workers (default: one per core)"),
     address: str = typer.Option(None, "--address", help="join this Ray cluster (host:port) instead of a local one"),
+    threads: int = typer.Option(None, "--threads", min=1,
+                                help="torch threads per worker (default: cores // workers locally, 1 on a cluster)"),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
@@ -249,8 +251,8 @@ def run(
     console = Console()
     plan = make_plan(s)
     try:
-        summary = run_plan(plan, results / s.name, workers=workers, address=address, console=console,
-                           progress=progress)
+        summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
+                           console=console, progress=progress)
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/yellow]: finished artefacts are kept; rerun the same "
                       "command to resume")

@@ -207,7 +207,8 @@ class _Progress:
 
 
 def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address: str | None = None,
-             cache: Path | None = None, console=None, progress: bool = True) -> RunSummary:
+             threads: int | None = None, cache: Path | None = None, console=None,
+             progress: bool = True) -> RunSummary:
     """Run every cell of ``plan`` that is not done yet, writing results under ``suite_dir``."""
     import ray
     from rich.console import Console
@@ -215,7 +216,8 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     console = console or Console()
     cpus = os.cpu_count() or 1
     workers = workers or cpus
-    threads = max(1, cpus // workers) if not address else 1  # one worker may use every core
+    if threads is None:  # one worker may use every core
+        threads = max(1, cpus // workers) if not address else 1
     suite_dir = Path(suite_dir)
     suite_dir.mkdir(parents=True, exist_ok=True)
     (suite_dir / "suite.json").write_text(json.dumps(plan.suite.model_dump(mode="json"), indent=2))
