@@ -25,8 +25,9 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
     Args:
         spec: the task.
         render: give the env a CPU render backend and ``render_mode="rgb_array"``.
-        variation: ``spawn_scale`` / ``object_scale`` options over the spec's defaults
-            (see :mod:`msgbench.tasks.variation`).
+        variation: ``spawn_scale`` / ``object_scale`` and scene options (``textured``,
+            ``instance``, ``clutter``, ``environment``) over the spec's defaults (see
+            :mod:`msgbench.tasks.variation`).
         overrides: extra ``gym.make`` kwargs, applied last.
     """
     import gymnasium as gym
@@ -46,6 +47,11 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
         if not spec.size_attrs:
             raise ValueError(f"task {spec.name} has no procedural object size; object_scale must be 1")
         env_id = scaled_env_id(spec.env_id, tuple(spec.size_attrs), var.object_scale)
+    if var.changes_scene:
+        from msgbench.perception.scene import SceneOptions, scene_env_id
+
+        env_id = scene_env_id(env_id, SceneOptions(tuple(spec.objects), var.textured, var.instance,
+                                                   var.clutter, var.environment))
     env = gym.make(env_id, **kwargs)
     if var.spawn_scale != 1.0:
         if not spec.spawn_groups:
@@ -61,6 +67,7 @@ def actor(name: str) -> FrameReader:
         return world_pose(getattr(env.unwrapped, name))
 
     read.__name__ = f"pose_of_{name}"
+    read.actor = name  # which env attribute a perception module must find for this frame
     return read
 
 

@@ -8,6 +8,9 @@
   are multiplied by k before the scene is built, so the env's own placement and
   success checks use the scaled size. Only tasks whose spec names ``size_attrs``
   support it.
+- ``textured``, ``instance``, ``clutter``, ``environment``: scene variants for perception
+  and transfer studies (object textures, held-out object instances, distractors, table /
+  background / lighting); see :mod:`msgbench.perception.scene`. All off by default.
 """
 
 from __future__ import annotations
@@ -19,21 +22,40 @@ import gymnasium as gym
 import torch
 
 
+SCENE_OPTIONS = ("textured", "instance", "clutter", "environment")
+
+
 @dataclasses.dataclass(frozen=True)
 class Variation:
     spawn_scale: float = 1.0
     object_scale: float = 1.0
+    textured: bool = False
+    instance: int = 0
+    clutter: int = 0
+    environment: int = 0
 
     def __post_init__(self) -> None:
         for name in ("spawn_scale", "object_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"variation {name} must be > 0, got {getattr(self, name)}")
+        if not isinstance(self.textured, bool):
+            raise ValueError(f"variation textured must be true or false, got {self.textured!r}")
+        for name in SCENE_OPTIONS[1:]:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"variation {name} must be an integer >= 0, got {value!r}")
+
+    @property
+    def changes_scene(self) -> bool:
+        """Whether any scene option (textures, instance, clutter, environment) is set."""
+        return bool(self.textured or self.instance or self.clutter or self.environment)
 
     @classmethod
     def from_options(cls, options: dict[str, Any]) -> Variation:
         unknown = set(options) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
-            raise ValueError(f"unknown variation options {sorted(unknown)}; allowed: spawn_scale, object_scale")
+            allowed = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ValueError(f"unknown variation options {sorted(unknown)}; allowed: {allowed}")
         return cls(**options)
 
 
