@@ -215,7 +215,7 @@ def validate(
         typer.echo(json.dumps({k: work[k] for k in ("cells", "streams_to_train", "episodes")}))
         return
     typer.echo(f"suite {s.name}: {work['cells']} cells ({len(s.tasks)} tasks x {len(s.demos)} demo counts x "
-               f"{len(s.seeds)} seeds x {len(s.methods)} methods)")
+               f"{len(s.seeds)} seeds x {len(s.methods)} methods x {len(s.variations)} scenes)")
     typer.echo(f"  streams: {work['streams']} distinct, {work['streams_to_train']} to train "
                f"({work['streams'] - work['streams_to_train']} cached)")
     typer.echo(f"  episodes: {work['episodes']} to run ({work['cells_done']} cells already done)")

@@ -229,3 +229,27 @@ def test_ctrl_c_cancels_cleanly(ci_run, tmp_path):
     for cell in (tmp_path / "ci" / "cells").glob("*"):
         assert (cell / "metrics.json").is_file()  # a cell folder exists only once complete
     assert not list((tmp_path / "ci" / "cells").glob(".*.tmp-*"))  # no temporary folder left behind
+
+
+def test_tiny_instance_transfer_suite(ci_run, tmp_path):
+    """Ground-truth and SIFT keypoint frames on a default and a cluttered textured scene:
+    every cell runs, keypoint cells record their frame errors, the report has both tables."""
+    suite = tmp_path / "transfer.yaml"
+    suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
+name: transfer
+methods: [object_frame, {{baseline: object_frame, frames: sift}}]
+variations: {{default: {{textured: true}}, clutter: {{textured: true, clutter: 3}}}}
+eval: {{episodes: 1, max_steps: 16}}
+traces: {{episodes: 0}}
+""")
+    _run(["run", str(suite), "--results", str(tmp_path), "--no-progress"], ci_run["cache"])
+    table = pd.read_parquet(tmp_path / "transfer" / "table.parquet")
+    assert len(table) == 4 and set(table["status"]) == {"done"}
+    assert set(table["variation"]) == {"default", "clutter"} and set(table["frames"]) == {"sim", "sift"}
+    for key in table[table["frames"] == "sift"]["key"]:
+        ep = pd.read_parquet(tmp_path / "transfer" / "cells" / key / "episodes.parquet")
+        assert (ep["frame_pos_cm"] < 1.5).all() and (ep["frame_rot_deg"] < 10).all()
+    _run(["report", "transfer", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])
+    md = (tmp_path / "rep" / "transfer.md").read_text()
+    assert "## Transfer: PickCube (3 demos)" in md and "| method | default | clutter |" in md
+    assert "## Frame estimation error" in md and "PickCube (sift)" in md

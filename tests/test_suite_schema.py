@@ -57,6 +57,9 @@ MALFORMED = {
     "missing methods": ("name: t\ntasks: [PickCube]\ndemos: [5]\n", ["methods", "Field required"]),
     "negative seed": (GOOD + "seeds: [-1]\n", ["seeds", "must be >= 0"]),
     "not yaml": ("name: [t\n", ["s.yaml:", "not valid YAML"]),
+    "unknown variation option": (GOOD + "variations: {default: {}, odd: {clutterr: 3}}\n",
+                                 ["variations", "variation 'odd'", "clutter"]),
+    "unknown frame source": (GOOD + "  - {baseline: global, frames: orb}\n", ["methods[2].frames", "'sift'"]),
     "not a mapping": ("- a\n- b\n", ["a suite is a mapping"]),
 }
 
@@ -178,3 +181,16 @@ def test_plan_stream_paths_are_the_stream_cache_paths(tmp_path):
     job = next(iter(plan.stream_jobs.values()))
     fake = DemoSet(task="PickCube", key=job.demos.key, path=tmp_path, demos=[], meta={})
     assert job.path(None, tmp_path) == stream_path(fake, job.choice, job.cfg, job.train, tmp_path)
+
+
+def test_variations_and_keypoint_frames_make_their_own_cells(tmp_path):
+    text = GOOD + "  - {baseline: object_frame, frames: sift}\nvariations: {default: {}, clutter: {clutter: 2}}\n"
+    cells = _one(text, tmp_path)
+    assert len(cells) == 3 * 2 and len({c.key for c in cells}) == 6
+    base = {c.key for c in _one(GOOD, tmp_path)}
+    default = {c.key for c in cells if c.variation == "default" and c.method.frames == "sim"}
+    assert default == base  # a default scene and ground-truth frames keep the earlier keys
+    sift = [c for c in cells if c.method.frames == "sift"]
+    assert sift[0].method.label() == "object_frame+frames=sift"
+    assert {s.id for c in sift for k in c.streams for s in k} <= {s.id for c in cells if c.method.frames == "sim"
+                                                                  for k in c.streams for s in k}

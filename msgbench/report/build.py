@@ -18,9 +18,11 @@ from msgbench.report.tables import (
     Results,
     ablation_table,
     composer_weighting_table,
+    frame_error_table,
     main_table,
     problem_cells,
     scaling_data,
+    transfer_table,
 )
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Suite
@@ -70,6 +72,18 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
             out.append((f"Ablation deltas ({n} demos)",
                         "Success minus the base method's (same composer and weighting, default options), "
                         "with a bootstrap 95% interval of the difference.\n\n" + markdown_table(ab, "ablation"), []))
+    if len(r.variations) > 1:
+        for n in r.demo_counts:
+            for task in r.tasks:
+                out.append((f"Transfer: {task} ({n} demos)",
+                            "Success per evaluation scene (the demos and the keypoint references are taken "
+                            f"in the '{r.variations[0]}' scene).\n\n"
+                            + markdown_table(transfer_table(r, task, n), "method"), []))
+    fe = frame_error_table(r)
+    if fe is not None:
+        out.append(("Frame estimation error", "Keypoint frames against the simulator's ground truth at every "
+                    f"read, rotation up to the symmetry {s.perception.symmetry}.\n\n"
+                    + markdown_table(fe, "task (backbone)"), []))
     if len(r.demo_counts) > 1:
         fig = plots.scaling(scaling_data(r), figdir / "scaling.png", _budget(s))
         out.append(("Data scaling", f"Success vs number of demos; training budget: {_budget(s)}.", [fig]))

@@ -63,10 +63,14 @@ class Results:
         self.table = collect_table(suite_dir, plan)
         self.methods = {c.method.label(): c.method for c in plan.cells}
         self.episodes: dict[str, np.ndarray] = {}
+        self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
+                if "frame_pos_cm" in ep:
+                    self.frames[key] = ep[["frame_pos_cm", "frame_rot_deg", "frame_accepted"]]
+        self.variations = list(plan.suite.variations)
 
     @property
     def tasks(self) -> list[str]:
@@ -78,9 +82,11 @@ class Results:
     def demo_counts(self) -> list[int]:
         return sorted(set(int(n) for n in self.table["demos"]))
 
-    def stat(self, method: str, tasks: list[str], demos: int) -> Stat:
+    def stat(self, method: str, tasks: list[str], demos: int, variation: str | None = None) -> Stat:
+        """``variation``: an evaluation scene by name; default: the suite's first."""
+        variation = variation or self.variations[0]
         rows = self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
-                          & (self.table["demos"] == demos)]
+                          & (self.table["demos"] == demos) & (self.table["variation"] == variation)]
         groups, per_seed, n = [], [], 0
         for task in tasks:
             t = rows[rows["task"] == task]
@@ -179,6 +185,38 @@ def _delta_text(r: Results, a: str, b: str, task: str, demos: int, n_boot: int =
     d = boot(ea) - boot(eb)
     point = np.mean([e.mean() for e in ea]) - np.mean([e.mean() for e in eb])
     return f"{point:+.2f} [{np.quantile(d, 0.025):+.2f}, {np.quantile(d, 0.975):+.2f}]"
+
+
+def transfer_table(r: Results, task: str, demos: int) -> pd.DataFrame | None:
+    """Methods x evaluation scenes for one task (the paper's Fig. S.2 layout)."""
+    if len(r.variations) < 2:
+        return None
+    out = {label: {v: r.stat(label, [task], demos, v).text() for v in r.variations} for label in r.methods}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def frame_error_table(r: Results) -> pd.DataFrame | None:
+    """Frame-estimation error of the keypoint methods per task and scene: mean position
+    (cm) / rotation (degrees) over every read, and the share of reads accepted."""
+    if not r.frames:
+        return None
+    t = r.table.set_index("key")
+    rows: dict[str, dict[str, str]] = {}
+    for key, df in r.frames.items():
+        label = f"{t.loc[key, 'task']} ({t.loc[key, 'frames']})"
+        rows.setdefault(label, {}).setdefault(t.loc[key, "variation"], [])
+        rows[label][t.loc[key, "variation"]].append(df)
+    out = {}
+    for label, by_var in rows.items():
+        out[label] = {}
+        for v in r.variations:
+            if v not in by_var:
+                out[label][v] = "–"
+                continue
+            df = pd.concat(by_var[v])
+            out[label][v] = (f"{df['frame_pos_cm'].mean():.2f} cm / {df['frame_rot_deg'].mean():.1f}° "
+                             f"({df['frame_accepted'].mean():.0%} accepted, n={len(df)})")
+    return pd.DataFrame.from_dict(out, orient="index")
 
 
 def scaling_data(r: Results) -> pd.DataFrame:

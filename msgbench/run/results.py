@@ -99,10 +99,13 @@ def collect_table(suite_dir: Path, plan: Plan | None = None):
     for cell in plan.cells if plan else []:
         if cell.key not in seen:
             rows.append(dict(cell.describe(), status=MISSING))
-    cols = ["task", "demos", "seed", "method", "kind", "composer", "weighting", "particles", "status",
+    cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
+            "particles", "status",
             "episodes", "successes", "success", "ci95", "mean_steps", "eval_seconds", "key", "error"]
     df = pd.DataFrame(rows)
     for c in cols:
         if c not in df:
             df[c] = None
+    df["variation"] = df["variation"].fillna("default")  # cells written before variations existed
+    df["frames"] = df["frames"].fillna("sim")
     return df[cols + [c for c in ("options",) if c in df]]

@@ -135,16 +135,21 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     policy = build_policy(cell, streams, demos)
     ev = cell.eval
     timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills) if ev["skill_timeouts"] else None
-    env = make_env(spec)
+    source, env_kwargs, variation = None, {}, dict(cell.variation_options)
+    if cell.method.frames != "sim":
+        source, env_kwargs, variation = keypoint_source(cell, spec, demos)
+    env = make_env(spec, variation=variation or None, **env_kwargs)
     rows, traces = [], {}
     try:
         for i, seed in enumerate(cell.eval_seeds):
             traced = i < cell.trace_episodes
             cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
                                 max_steps=ev["max_steps"], record_objects=traced, record_chunks=traced)
-            ep = run_episode(spec, env, policy, seed, cfg)
+            ep = run_episode(spec, env, policy, seed, cfg, frame_source=source)
             rows.append(dict(episode=i, seed=seed, success=bool(ep.success), steps=int(ep.steps),
                              wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
+            if source is not None:
+                rows[-1].update(source.episode_errors())
             if traced:
                 try:
                     out = _trace(ep, spec, cell, i)
@@ -156,6 +161,54 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     finally:
         env.close()
     return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0)
+
+
+class MeasuredSource:
+    """A keypoint frame source that also reads the simulator's ground truth at every read,
+    for the frame-estimation error (cm, degrees up to the objects' symmetry) per episode."""
+
+    def __init__(self, inner, symmetry: str):
+        self.inner, self.symmetry = inner, symmetry
+        self.errors: list[tuple[float, float, bool]] = []
+
+    def reset(self, env, spec) -> None:
+        self.inner.reset(env, spec)
+        self.spec, self.errors = spec, []
+
+    def read(self, env, names):
+        from msgbench.perception.metrics import frame_error
+
+        out = self.inner.read(env, names)
+        record = self.inner.diagnostics[-1]["frames"] if self.inner.diagnostics else {}
+        for name, pose in out.items():
+            kinds = [r.get("source") for r in record.get(name, [])]
+            if "ground_truth" in kinds:
+                continue
+            gt = self.spec.frames[name](env).to(torch.float64)
+            pos, rot = frame_error(pose.numpy(), gt.numpy(), self.symmetry)
+            self.errors.append((float(pos.mean()), float(rot.mean()), all(k == "estimate" for k in kinds)))
+        return out
+
+    def episode_errors(self) -> dict[str, float]:
+        if not self.errors:
+            return dict(frame_pos_cm=float("nan"), frame_rot_deg=float("nan"), frame_accepted=float("nan"))
+        pos, rot, ok = zip(*self.errors)
+        return dict(frame_pos_cm=sum(pos) / len(pos), frame_rot_deg=sum(rot) / len(rot),
+                    frame_accepted=sum(ok) / len(ok))
+
+
+def keypoint_source(cell: Cell, spec, demos):
+    """The cell's keypoint frame source (references from the first demo, rendered in the
+    suite's reference scene), the env kwargs of its camera, and the evaluation scene (the
+    cell's variation, as the suite gives it: the same scene as the ground-truth methods)."""
+    from msgbench.perception.camera import CameraConfig
+    from msgbench.perception.source import KeypointFrameSource
+
+    p = cell.perception
+    camera = CameraConfig()
+    inner = KeypointFrameSource.from_demo(spec, demos.demos[0], cell.method.frames, camera=camera,
+                                          variation=dict(p["reference"]), min_confidence=p["min_confidence"])
+    return MeasuredSource(inner, p["symmetry"]), camera.env_kwargs(), dict(cell.variation_options)
 
 
 def episodes_parquet(rows: list[dict[str, Any]]) -> bytes:

@@ -104,17 +104,28 @@ class Cell:
     eval_seeds: tuple[int, ...]
     eval: dict[str, Any]
     trace_episodes: int
+    variation: str = "default"
+    variation_options: dict[str, Any] = dataclasses.field(default_factory=dict)
+    perception: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @cached_property
     def key(self) -> str:
         return content_key(self.identity())
 
     def identity(self) -> dict[str, Any]:
-        """Exactly what changes the cell's results (not its label, not its traces)."""
-        return dict(task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
-                    method=self.method.model_dump(exclude={"name"}),
-                    streams=[[s.id for s in skill] for skill in self.streams],
-                    eval=self.eval, eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
+        """Exactly what changes the cell's results (not its label, not its traces). Options
+        at their defaults that came later (frames, variation) stay out, so earlier keys hold."""
+        method = self.method.model_dump(exclude={"name"})
+        if method["frames"] == "sim":
+            del method["frames"]
+        out = dict(task=self.task.model_dump(), demos=self.demos.key, seed=self.seed, method=method,
+                   streams=[[s.id for s in skill] for skill in self.streams],
+                   eval=self.eval, eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
+        if self.variation_options:
+            out["variation"] = self.variation_options
+        if self.method.frames != "sim":
+            out["perception"] = self.perception
+        return out
 
     def describe(self) -> dict[str, Any]:
         m = self.method
@@ -123,7 +134,8 @@ class Cell:
                     baseline=m.baseline, composer=m.composer, weighting=m.weighting, particles=m.k,
                     options=m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
                     eval=self.eval, eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
-                    demo_key=self.demos.key)
+                    demo_key=self.demos.key, variation=self.variation, variation_options=self.variation_options,
+                    frames=m.frames)
 
 
 @dataclasses.dataclass
@@ -171,6 +183,8 @@ def make_plan(suite: Suite) -> Plan:
                             job = StreamJob(dj, c, cfg, train, suite.train.epochs)
                             jobs.append(stream_jobs.setdefault(job.id, job))
                         skills.append(tuple(jobs))
-                    cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
-                                      eval_opts, suite.traces.episodes))
+                    for vname, voptions in suite.variations.items():
+                        cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
+                                          eval_opts, suite.traces.episodes, vname, dict(voptions),
+                                          suite.perception.model_dump()))
     return Plan(suite, cells, demo_jobs, stream_jobs)

@@ -46,6 +46,8 @@ class Method(Strict):
     ode_steps: int = Field(10, ge=1)
     eta: float = Field(0.01, gt=0)
     normalise_weights: bool = True
+    frames: Literal["sim", "sift", "dino"] = Field(
+        "sim", description="object frames at evaluation: the simulator's, or keypoints with this backbone")
 
     @model_validator(mode="after")
     def _one_kind(self) -> Method:
@@ -144,6 +146,15 @@ class TraceOptions(Strict):
     episodes: int = Field(0, ge=0)
 
 
+class PerceptionOptions(Strict):
+    """For methods with keypoint frames: the scene the references are taken in (the demos'
+    appearance), the acceptance threshold, and the objects' symmetry for frame errors."""
+
+    reference: dict[str, Any] = Field(default_factory=lambda: {"textured": True})
+    min_confidence: float = Field(0.5, ge=0, le=1)
+    symmetry: str = "C1"
+
+
 class RunOptions(Strict):
     max_retries: int = Field(1, ge=0)
 
@@ -161,6 +172,26 @@ class Suite(Strict):
     eval: EvalOptions = EvalOptions()
     traces: TraceOptions = TraceOptions()
     run: RunOptions = RunOptions()
+    variations: dict[str, dict[str, Any]] = Field(
+        default_factory=lambda: {"default": {}},
+        description="evaluation scenes by name: variation options over the task's (demos stay default)")
+    perception: PerceptionOptions = PerceptionOptions()
+
+    @field_validator("variations")
+    @classmethod
+    def _variations(cls, v: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        from msgbench.tasks.variation import Variation
+
+        if not v:
+            raise ValueError("needs at least one variation (default: {default: {}})")
+        for name, options in v.items():
+            if not NAME_PATTERN.match(name):
+                raise ValueError(f"variation name {name!r} must be a plain name (letters, digits, '-', '_', '.')")
+            try:
+                Variation.from_options(dict(options))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"variation {name!r}: {e}") from None
+        return v
 
     @field_validator("name")
     @classmethod
