@@ -19,6 +19,7 @@ from msgbench.compose.streams import (
     FieldOut,
     FrameStream,
     GaussianPrior,
+    MixturePrior,
     StreamEval,
     from_stream_model,
 )
@@ -37,7 +38,7 @@ from msgbench.compose.weights import (
 
 __all__ = [
     "COMPOSERS", "SCHEDULES", "WEIGHTINGS", "ComposeConfig", "ComposeResult", "FieldOut", "FrameStream",
-    "GaussianPrior", "StreamEval", "WeightInputs", "Weighting", "compose", "endpoint_estimates",
+    "GaussianPrior", "MixturePrior", "StreamEval", "WeightInputs", "Weighting", "compose", "endpoint_estimates",
     "expand_weights", "from_stream_model", "logvar_weights", "make_weighting", "particle_variance",
     "particle_weights", "schedule", "stream_scores", "weighted_state_mean",
 ]

@@ -10,6 +10,9 @@ Internally the state is Z (B, K, T, F', 8): F' = 1 with sample matching (one sha
 state), F' = F without (one state per stream, the paper's "w/o sample matching").
 Stream f is evaluated at Z[..., min(f, F'-1), :].
 
+- z0: with sample matching, one draw from stream 0's prior mapped to world (under a
+  ``mixture`` prior: a component drawn, then its Gaussian) and read by every stream in its
+  own frame; without, each stream's own draw.
 - ``ensemble``: each stream integrates its own velocity from the matched z0 (or its own
   noise); the world samples are combined by the weighted per-dimension geodesic mean.
 - ``flow``: every Euler step moves the state(s) with the composed world velocity
@@ -21,7 +24,9 @@ Stream f is evaluated at Z[..., min(f, F'-1), :].
   ``-Log(q_mu^-1 q_z Exp(-t omega_f)) / ((1-t) s_r^2)`` in the body tangent at q_z,
   step ``h = eta sigma_t^2``, ``sigma_t^2 = (1-t)^2 s^2 + t^2 c^2`` per group
   (s: prior std, stream mean of s^2; c: data scale, default s), and
-  ``z <- z Exp(h score + sqrt(2h) eps)``. Without matching (our extension, DESIGN.md
+  ``z <- z Exp(h score + sqrt(2h) eps)``. Under a ``mixture`` prior mu_f is not known
+  from v: the score uses the responsibility-weighted component means, an APPROXIMATION
+  (``reference.mixture_scores``). Without matching (our extension, DESIGN.md
   defines it only for ensemble and flow) each state gets the composed score at its own
   states and its own noise.
 - ``mcmc_matched_steps``: ``flow`` with steps * (M + 1) Euler steps, the same number of

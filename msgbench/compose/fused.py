@@ -27,7 +27,7 @@ import msgbench.geometry as g
 from msgbench.compose import kernels as k
 from msgbench.compose.batched import evaluate_fields
 from msgbench.compose.config import ComposeResult
-from msgbench.compose.streams import FrameStream
+from msgbench.compose.streams import FrameStream, MixturePrior
 from msgbench.compose.weights import Weighting, WeightInputs
 
 
@@ -118,14 +118,15 @@ class FrameMaps:
 def _work_dtype(streams) -> torch.dtype:
     """The loop runs in the lowest precision any field computes in (it limits the result anyway)."""
     dtypes = {s.dtype for s in streams}
-    return torch.float32 if torch.float32 in dtypes else streams[0].prior.mean.dtype
+    return torch.float32 if torch.float32 in dtypes else streams[0].prior.dtype
 
 
 def _prior_sample(prior, K: int, generator) -> torch.Tensor:
-    """``GaussianPrior.sample``: the same draw, rotations through ``kernels``. (B, K, T, 8) model units."""
-    B, T, _ = prior.mean.shape
-    eps = torch.randn(B, K, T, 7, generator=generator, dtype=prior.mean.dtype)
-    m = prior.mean[:, None]
+    """``GaussianPrior.sample`` / ``MixturePrior.sample``: the same draws, rotations through
+    ``kernels``. (B, K, T, 8) model units."""
+    m = prior.pick(K, generator) if isinstance(prior, MixturePrior) else prior.mean[:, None]
+    B, _, T, _ = m.shape
+    eps = torch.randn(B, K, T, 7, generator=generator, dtype=prior.dtype)
     q = k.quat_mul(m[..., 3:7], k.quat_exp(prior.rot_std * eps[..., 3:6]))
     return torch.cat([m[..., :3] + prior.pos_std * eps[..., :3], q, m[..., 7:] + prior.grip_std * eps[..., 6:]], -1)
 
@@ -183,7 +184,7 @@ def _time_grid(steps: int) -> list[float]:
 # ---------------------------------------------------------------- composers
 def compose_fused(streams, weighting: Weighting, cfg, generator) -> ComposeResult:
     """``composers.compose`` after its checks, for FrameStreams (see :func:`supports`)."""
-    out = streams[0].prior.mean.dtype
+    out = streams[0].prior.dtype
     work = _work_dtype(streams)
     maps = FrameMaps(streams)
     Z0 = _initial(streams, maps, cfg.particles, cfg.sample_matching, generator)
@@ -228,6 +229,25 @@ def _prior_world(fields: _Fields, dtype: torch.dtype):
     return mu, std
 
 
+def _prior_components_world(fields: _Fields, dtype: torch.dtype):
+    """World component means (B, 1, T, F, M, 8), M the most components of any stream (a
+    Gaussian prior is one), a mask (F, M) of the real ones, and stds (F, 3), as
+    ``reference._prior_stats`` under a mixture."""
+    streams = fields.streams
+    local = [s.prior.means if isinstance(s.prior, MixturePrior) else s.prior.mean[:, None] for s in streams]
+    M = max(m.shape[1] for m in local)
+    mask = torch.zeros(len(streams), M, dtype=torch.bool)
+    padded = []
+    for f, m in enumerate(local):  # pad with copies of the first component, masked out below
+        mask[f, :m.shape[1]] = True
+        padded.append(torch.cat([m, m[:, :1].expand(-1, M - m.shape[1], -1, -1)], dim=1))
+    means = torch.stack(padded, dim=-2).to(torch.float64)  # (B, M, T, F, 8): M where affine maps K
+    mu = fields.maps.affine(means, "to_world").permute(0, 2, 3, 1, 4)[:, None].to(dtype)
+    std = torch.tensor([[s.prior.pos_std * s.norm.alpha, s.prior.rot_std, s.prior.grip_std] for s in streams],
+                       dtype=torch.float64)
+    return mu, mask, std
+
+
 def _group7(x: torch.Tensor) -> torch.Tensor:
     return x[..., [0, 0, 0, 1, 1, 1, 2]]
 
@@ -254,6 +274,42 @@ class _Scores:
         return torch.cat([x0_pos, d_rot, x0_grip], dim=-1) * scale
 
 
+class _MixtureScores(_Scores):
+    """``reference.mixture_scores``, F streams at once: an APPROXIMATION of the score under
+    a mixture prior. ``E[mu | z]`` is replaced by the component means weighted by the
+    responsibilities of z under each component's time-t marginal, N((1-t) mu_k + t x1_hat,
+    sigma_t^2) with sigma_t^2 = (1-t)^2 s^2 + t^2 c^2; the score is the responsibility-
+    weighted sum of the Gaussian component scores. Means mu: (B, 1, T, F, M, 8); mask
+    (F, M) marks the real components; data_scale: c (3,) or None (each stream's s)."""
+
+    def __init__(self, mu: torch.Tensor, mask: torch.Tensor, std: torch.Tensor, data_scale, dtype: torch.dtype):
+        super().__init__(mu, std, dtype)
+        self.log_mask = torch.zeros(mask.shape, dtype=dtype).masked_fill(~mask, float("-inf"))  # padding: r = 0
+        var = _group7(std ** 2)  # (F, 7) float64
+        self._var64 = var
+        self._c2 = var if data_scale is None else _group7(torch.tensor(data_scale, dtype=torch.float64) ** 2)
+        self._resp: dict = {}
+
+    def resp_scale(self, t: float) -> torch.Tensor:
+        """(F, 1, 7) ``(1-t)^2 / sigma_t^2``: the responsibilities' precision on x0_hat - mu_k."""
+        if t not in self._resp:
+            prec = (1.0 - t) ** 2 / ((1.0 - t) ** 2 * self._var64 + t ** 2 * self._c2)
+            self._resp[t] = prec[:, None].to(self.var.dtype)
+        return self._resp[t]
+
+    def __call__(self, Z: torch.Tensor, v: torch.Tensor, t: float, scale: torch.Tensor) -> torch.Tensor:
+        tv = t * v
+        x0_pos = (Z[..., :3] - tv[..., :3]).unsqueeze(-2) - self.mu_pos  # (B, K, T, F, M, 3)
+        x0_grip = (Z[..., 7:] - tv[..., 6:]).unsqueeze(-2) - self.mu_grip
+        x0_q = k.quat_mul(Z[..., 3:7], k.quat_exp(-tv[..., 3:6]))  # (B, K, T, F, 4)
+        d_rot = k.quat_log((x0_q[..., None, None, :] @ self.L).squeeze(-2))
+        diff = torch.cat([x0_pos, d_rot, x0_grip], dim=-1)  # (B, K, T, F, M, 7)
+        # APPROXIMATION: responsibilities under N(x1_hat, c^2) data, one component per chunk (sum over T)
+        logits = -0.5 * (diff.square() * self.resp_scale(t)).sum(-1).sum(2, keepdim=True) + self.log_mask
+        r = torch.softmax(logits, dim=-1).unsqueeze(-1)  # (B, K, 1, F, M, 1)
+        return (r * diff).sum(-2) * scale
+
+
 def _corrector(fields: _Fields, cfg, Z, t: float, scores: _Scores, std, generator, out) -> torch.Tensor:
     s2 = (std ** 2).mean(0)  # (3,) float64
     c2 = s2 if cfg.data_scale is None else torch.tensor(cfg.data_scale, dtype=torch.float64) ** 2
@@ -275,7 +331,10 @@ def _flow(fields: _Fields, cfg, Z0, steps: int, M: int, generator, out: torch.dt
     Z = Z0.to(fields.dtype)
     ts = _time_grid(steps)
     kept = [] if cfg.keep_states else None
-    if M:
+    if M and any(isinstance(s.prior, MixturePrior) for s in fields.streams):
+        mu, mask, std = _prior_components_world(fields, fields.dtype)
+        scores = _MixtureScores(mu, mask, std, cfg.data_scale, fields.dtype)
+    elif M:
         mu, std = _prior_world(fields, fields.dtype)
         scores = _Scores(mu, std, fields.dtype)
     nfe = 0

@@ -23,7 +23,8 @@ from msgbench.policy.stream import StreamModel
 
 def check_skill_streams(skill: int, streams: list[StreamModel]) -> None:
     """Streams composed together must belong to one skill and share one prior (kind and scales):
-    sample matching maps one world z0 into every frame, which only the same prior makes exact."""
+    sample matching maps one world z0 into every frame, which only the same prior makes exact.
+    Under ``mixture`` each stream keeps its own demo frame poses (its components)."""
     if not streams:
         raise ValueError(f"skill {skill} has no streams")
     for s in streams:

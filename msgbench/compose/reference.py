@@ -13,7 +13,7 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.compose.config import ComposeResult
-from msgbench.compose.streams import StreamEval
+from msgbench.compose.streams import MixturePrior, StreamEval
 from msgbench.compose.weights import Weighting, WeightInputs
 from msgbench.policy.flow import euler_step, time_grid
 
@@ -88,11 +88,81 @@ def stream_scores(Z: torch.Tensor, v: torch.Tensor, t: torch.Tensor, mu: torch.T
     return -diff / ((1.0 - t) * var)
 
 
+def responsibilities(diff: torch.Tensor, var_t: torch.Tensor) -> torch.Tensor:
+    """Component probabilities of a chunk from its offsets to the M components.
+
+    diff: (B, K, T, M, 7) offsets ``(1-t) (x0_hat - mu_k)`` of the state from each
+    component's time-t mean (rotation: body tangent); var_t: (7,) that marginal's variance.
+    Returns (B, K, 1, M, 1): softmax over M of ``-1/2 sum_{T, dims} diff^2 / var_t`` (equal
+    component weights; one component per chunk, so the log densities add over T)."""
+    logits = -0.5 * (diff.square() / var_t).sum(-1, keepdim=True).sum(2, keepdim=True)
+    return torch.softmax(logits, dim=-2)
+
+
+def mixture_scores(Z: torch.Tensor, v: torch.Tensor, t: torch.Tensor, mus: list[torch.Tensor],
+                   std: torch.Tensor, data_scale: torch.Tensor | None = None) -> torch.Tensor:
+    """Each stream's score under a Gaussian-mixture prior, world units: an APPROXIMATION.
+
+    For x0 ~ sum_k pi_k N(mu_k, s^2) and the linear path the exact score is
+    ``-(z - t E[x1|z] - (1-t) E[mu|z]) / ((1-t)^2 s^2) = -(E[x0|z] - E[mu|z]) / ((1-t) s^2)``;
+    v gives E[x0|z] = x0_hat = z - t v, but not E[mu|z] (DESIGN.md, "Flow MCMC"). We take
+    ``E[mu|z] ~ sum_k r_k mu_k``: the component means, entering the score scaled by
+    (1 - t), weighted by the responsibilities r_k of z under each component's time-t
+    marginal with the data replaced by N(x1_hat, c^2), x1_hat = z + (1-t) v the stream's
+    own endpoint estimate: ``r_k ∝ N(z; (1-t) mu_k + t x1_hat, sigma_t^2)``, sigma_t^2 =
+    (1-t)^2 s^2 + t^2 c^2 (the corrector's sigma_t, c the data scale, default s). Since
+    ``z - (1-t) mu_k - t x1_hat = (1-t) (x0_hat - mu_k)``, only x0_hat is needed. The score
+    is the r-weighted sum of the Gaussian component scores of :func:`stream_scores`; for
+    rotations, the r-weighted body-tangent offsets ``sum_k r_k Log(q_mu_k^-1 x0_hat)``.
+
+    It is exact at t = 0 and for one component (then it is :func:`stream_scores`). Where
+    the components' time-t marginals overlap (t near 1), r_k is a guess: the true one
+    depends on the data, which v does not reveal.
+
+    Z: (B, K, T, F', 8); v: (B, K, T, F, 7) world velocities; t < 1; mus: F tensors
+    (B, 1, T, M_f, 8) of world component means; std: (F, 3) [pos, rot, gripper];
+    data_scale: (3,) c, or None for each stream's own prior std.
+    Returns (B, K, T, F, 7).
+    """
+    F = v.shape[-2]
+    Z = _expand(Z, F)
+    out = []
+    for f, mu in enumerate(mus):
+        var = _group7(std[f].to(Z.dtype) ** 2)  # (7,)
+        c2 = var if data_scale is None else _group7(data_scale.to(Z.dtype) ** 2)
+        z, vf = Z[..., f, :], v[..., f, :]
+        x0_pos = (z[..., :3] - t * vf[..., :3])[..., None, :]
+        x0_grip = (z[..., 7:] - t * vf[..., 6:])[..., None, :]
+        x0_q = g.quat_mul(z[..., 3:7], g.quat_exp(-t * vf[..., 3:6]))[..., None, :]
+        d_rot = g.quat_log(g.quat_mul(g.quat_conj(mu[..., 3:7]), x0_q))
+        diff = torch.cat([x0_pos - mu[..., :3], d_rot, x0_grip - mu[..., 7:]], dim=-1)  # (B, K, T, M, 7)
+        # APPROXIMATION (see the docstring): E[mu | z] from responsibilities under N(x1_hat, c^2) data
+        r = responsibilities((1.0 - t) * diff, (1.0 - t) ** 2 * var + t ** 2 * c2)
+        out.append(-(r * diff).sum(-2) / ((1.0 - t) * var))
+    return torch.stack(out, dim=-2)
+
+
+def has_mixture_prior(streams) -> bool:
+    """Whether any stream's prior is a :class:`~msgbench.compose.streams.MixturePrior`."""
+    return any(isinstance(getattr(s, "prior", None), MixturePrior) for s in streams)
+
+
 def _prior_stats(streams):
+    """World prior means and stds (F, 3): (B, 1, T, F, 8) for Gaussian priors; F tensors
+    (B, 1, T, M_f, 8) of component means when any prior is a mixture."""
+    if has_mixture_prior(streams):
+        stats = [s.prior_components_world() for s in streams]
+        return [m for m, _ in stats], torch.stack([s for _, s in stats], dim=0)
     stats = [s.prior_world() for s in streams]
     mu = torch.stack([m for m, _ in stats], dim=-2)  # (B, 1, T, F, 8)
     std = torch.stack([s for _, s in stats], dim=0)  # (F, 3)
     return mu, std
+
+
+def _scores(Z, v, t, mu, std, data_scale):
+    if isinstance(mu, list):
+        return mixture_scores(Z, v, t, mu, std, data_scale)
+    return stream_scores(Z, v, t, mu, std)
 
 
 # ---------------------------------------------------------------- composers
@@ -116,12 +186,13 @@ def _ensemble(streams, weighting, cfg, Z) -> ComposeResult:
 def _corrector(streams, weighting, cfg, Z, t, mu, std, generator) -> torch.Tensor:
     F = len(streams)
     s2 = (std.to(Z.dtype) ** 2).mean(0)  # (3,)
-    c2 = s2 if cfg.data_scale is None else torch.tensor(cfg.data_scale, dtype=Z.dtype) ** 2
+    c = None if cfg.data_scale is None else torch.tensor(cfg.data_scale, dtype=Z.dtype)
+    c2 = s2 if c is None else c ** 2
     h = _group7(cfg.eta * ((1 - t) ** 2 * s2 + t ** 2 * c2))  # (7,)
     for _ in range(cfg.mcmc_steps):
         v, prog, lv = _stack(_evaluate(streams, Z, t))
         w_score, _ = _weights(weighting, Z, t, v, prog, lv, F)
-        score = (w_score * stream_scores(Z, v, t, mu, std)).sum(-2, keepdim=True)  # (B, K, T, 1, 7)
+        score = (w_score * _scores(Z, v, t, mu, std, c)).sum(-2, keepdim=True)  # (B, K, T, 1, 7)
         eps = torch.randn(*Z.shape[:-1], 7, generator=generator, dtype=Z.dtype)
         frame = getattr(streams[0], "frame", None)
         if frame is not None:  # noise drawn in the source frame: the sampler stays equivariant

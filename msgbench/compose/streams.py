@@ -13,6 +13,9 @@ progress and logvar heads). Seen from world (DESIGN.md, "Conventions"):
 Shapes: states (B, K, T, 8) = [pos(3), quat wxyz(4), gripper(1)], velocities
 (B, K, T, 7) = [linear(3), body angular(3), gripper(1)]. B envs, K particles, T horizon.
 Frames (B, 7) broadcast over K and T.
+
+Priors: :class:`GaussianPrior` (``pose``, ``standard``) or :class:`MixturePrior`
+(``mixture``: one Gaussian component per demo frame pose).
 """
 
 from __future__ import annotations
@@ -61,16 +64,60 @@ class GaussianPrior:
     rot_std: float
     grip_std: float
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean.dtype
+
     def sample(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws."""
         B, T, _ = self.mean.shape
-        dt = self.mean.dtype
-        eps = torch.randn(B, K, T, 7, generator=generator, dtype=dt)
-        p, q, gr = split(self.mean[:, None])
-        pos = p + self.pos_std * eps[..., :3]
-        quat = g.quat_mul(q.expand(B, K, T, 4), g.quat_exp(self.rot_std * eps[..., 3:6]))
-        grip = gr + self.grip_std * eps[..., 6:]
-        return join(pos, quat, grip)
+        eps = torch.randn(B, K, T, 7, generator=generator, dtype=self.mean.dtype)
+        return _draw(self.mean[:, None], eps, self)
+
+
+@dataclasses.dataclass
+class MixturePrior:
+    """The ``mixture`` prior (``policy.priors``) in a stream's local MODEL units: M equally
+    likely Gaussian components that share one isotropic std per group.
+
+    means: (B, M, T, 8) component means, local model-unit states (quaternion = rotation
+    mean); pos_std: model units; rot_std: radians (body frame); grip_std: gripper units.
+    A draw picks one component per chunk, as ``policy.priors.sample_prior`` does, then
+    draws from that Gaussian.
+    """
+
+    means: torch.Tensor
+    pos_std: float
+    rot_std: float
+    grip_std: float
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    def pick(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K, T, 8): the mean of one uniformly drawn component per (env, particle)."""
+        B, M = self.means.shape[:2]
+        if M == 1:  # no index draw: one component then draws exactly as GaussianPrior
+            return self.means[:, :1].expand(B, K, *self.means.shape[2:])
+        idx = torch.randint(M, (B, K), generator=generator)
+        return self.means[torch.arange(B)[:, None], idx]
+
+    def sample(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K, T, 8) local model-unit draws: a component index, then its Gaussian noise."""
+        mean = self.pick(K, generator)
+        eps = torch.randn(*mean.shape[:-1], 7, generator=generator, dtype=mean.dtype)
+        return _draw(mean, eps, self)
+
+
+def _draw(mean: torch.Tensor, eps: torch.Tensor, prior) -> torch.Tensor:
+    """Isotropic draws around ``mean`` (B, K' in {1, K}, T, 8) from unit noise eps (B, K, T, 7)."""
+    B, K, T, _ = eps.shape
+    p, q, gr = split(mean)
+    pos = p + prior.pos_std * eps[..., :3]
+    quat = g.quat_mul(q.expand(B, K, T, 4), g.quat_exp(prior.rot_std * eps[..., 3:6]))
+    grip = gr + prior.grip_std * eps[..., 6:]
+    return join(pos, quat, grip)
 
 
 class FrameStream:
@@ -79,7 +126,7 @@ class FrameStream:
     Args:
         field: ``(z_model (B, K, T, 8), t scalar tensor) -> FieldOut`` in local model units.
         frame: (B, 7) world pose of the stream's frame, wxyz.
-        prior: the stream's own prior (local model units).
+        prior: the stream's own prior (local model units): a GaussianPrior or a MixturePrior.
         norm: the stream's position normaliser (shift, alpha); identity by default.
         name: for messages.
         dtype: the dtype the field computes in (a network's parameters); the fused
@@ -140,11 +187,20 @@ class FrameStream:
         return self.to_world(self.prior.sample(K, generator))
 
     def prior_world(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """World image of the prior: mean (B, 1, T, 8) and std (3,) [pos m, rot rad, gripper]."""
-        mean = self.to_world(self.prior.mean[:, None])
-        std = torch.tensor([self.prior.pos_std * self.norm.alpha, self.prior.rot_std, self.prior.grip_std],
-                           dtype=mean.dtype)
-        return mean, std
+        """World image of a Gaussian prior: mean (B, 1, T, 8) and std (3,) [pos m, rot rad, gripper]."""
+        if isinstance(self.prior, MixturePrior):
+            raise TypeError(f"stream {self.name}: a mixture prior has no single mean; use prior_components_world")
+        return self.to_world(self.prior.mean[:, None]), self._prior_std()
+
+    def prior_components_world(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """World images of the prior's components: means (B, 1, T, M, 8) (M = 1 for a
+        Gaussian prior) and their shared std (3,) [pos m, rot rad, gripper]."""
+        local = self.prior.means if isinstance(self.prior, MixturePrior) else self.prior.mean[:, None]
+        return self.to_world(local).transpose(1, 2)[:, None], self._prior_std()
+
+    def _prior_std(self) -> torch.Tensor:
+        p = self.prior
+        return torch.tensor([p.pos_std * self.norm.alpha, p.rot_std, p.grip_std], dtype=p.dtype)
 
 
 def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_now: torch.Tensor, *,
@@ -160,7 +216,8 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
         cond: optional (B, K, D) per-particle condition (virtual poses); default: the
             condition from ``ee_local`` shared by all K particles.
 
-    Only the ``pose`` and ``standard`` priors are Gaussian; ``mixture`` is refused here.
+    The ``pose`` and ``standard`` priors become a :class:`GaussianPrior`, ``mixture`` a
+    :class:`MixturePrior` with one component per demo frame pose.
     """
     pc = model.cfg.prior
     B, T = ee_local.shape[0], model.cfg.horizon
@@ -174,13 +231,32 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
         mean = torch.zeros(B, T, 8, dtype=dt)
         mean[..., 3] = 1.0
         prior = GaussianPrior(mean, 1.0, pc.rot_std, 1.0)
+    elif pc.kind == "mixture":
+        prior = mixture_prior(model, B, dt)
     else:
-        raise ValueError(
-            f"stream {model.name}: the {pc.kind!r} prior is not Gaussian; composition supports "
-            "'pose' and 'standard' (the mixture MCMC approximation is not built yet)")
+        raise ValueError(f"stream {model.name}: unknown prior {pc.kind!r}")
     base = model.condition(ee_local, grip_now, context) if cond is None else None
     dtype = next(model.parameters()).dtype
     return FrameStream(ModelField(model, base, cond), frame, prior, norm=model.norm, name=model.name, dtype=dtype)
+
+
+def mixture_prior(model, B: int, dtype: torch.dtype) -> MixturePrior:
+    """A ``mixture``-prior StreamModel's prior as a MixturePrior, (B, M, T, 8) local model units.
+
+    ``policy.priors.sample_prior`` draws a world pose N(center, pos_std^2 I) with body
+    rotation noise Exp(N(0, rot_std^2 I)) about the center's rotation, and maps it into a
+    demo frame pose F_k drawn uniformly: component k is the isotropic Gaussian around
+    F_k^-1 center (positions then in model units), with gripper N(0, 1).
+    """
+    mix = model.mixture
+    if mix is None:
+        raise ValueError(f"stream {model.name}: a mixture-prior stream needs its MixtureData (demo frame poses)")
+    frames = mix.frames.to(dtype)
+    local = g.to_local(mix.center.to(dtype).expand(len(frames), 7), frames)  # (M, 7)
+    T = model.cfg.horizon
+    means = join(model.norm.to_model("position", local[:, :3]), local[:, 3:], torch.zeros(len(frames), 1, dtype=dtype))
+    means = means[None, :, None].expand(B, len(frames), T, 8)
+    return MixturePrior(means, mix.pos_std / model.norm.alpha, model.cfg.prior.rot_std, 1.0)
 
 
 class ModelField:
