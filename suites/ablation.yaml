@@ -30,7 +30,9 @@ methods:
   - grid:
       weighting: [constant, threshold, linear, exponential, logvar_6d, logvar_2d]
     composer: mcmc_matched_steps  # flow with MCMC's number of network evaluations
-  # "with mixture prior" (Tab. III, MCMC) is left out: composing mixture-prior streams is
-  # not built yet, and such cells would fail with that message.
+  - grid:
+      weighting: [constant, threshold, linear, exponential, logvar_6d, logvar_2d]
+    composer: mcmc
+    prior: mixture                # with mixture prior (its MCMC score is an approximation)
 eval:
   episodes: 30

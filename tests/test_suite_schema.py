@@ -116,7 +116,7 @@ def test_shipped_suites_expand_to_the_paper_tables():
     grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.conditioning
             and m.sample_matching and m.composer in ("ensemble", "flow", "mcmc")]
     assert len(grid) == 24  # Tab. II: 3 composers x 8 weightings
-    assert len(ablation.suite.methods) == 60 and len(ablation.cells) == 5 * 3 * 60
+    assert len(ablation.suite.methods) == 66 and len(ablation.cells) == 5 * 3 * 66
     main = make_plan(load_suite("suites/main.yaml"))
     assert len(main.cells) == 11 * 3 * 7
     for name in ("smoke", "ci", "scaling"):

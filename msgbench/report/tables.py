@@ -69,7 +69,7 @@ class Results:
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:
-                    self.frames[key] = ep[["frame_pos_cm", "frame_rot_deg", "frame_accepted"]]
+                    self.frames[key] = ep.filter(like="frame_")
         self.variations = list(plan.suite.variations)
 
     @property
@@ -197,7 +197,8 @@ def transfer_table(r: Results, task: str, demos: int) -> pd.DataFrame | None:
 
 def frame_error_table(r: Results) -> pd.DataFrame | None:
     """Frame-estimation error of the keypoint methods per task and scene: mean position
-    (cm) / rotation (degrees) over every read, and the share of reads accepted."""
+    (cm) / rotation (degrees) over every read (fallbacks included: what the policy got),
+    the share of reads accepted, and the error of the accepted reads."""
     if not r.frames:
         return None
     t = r.table.set_index("key")
@@ -214,8 +215,12 @@ def frame_error_table(r: Results) -> pd.DataFrame | None:
                 out[label][v] = "–"
                 continue
             df = pd.concat(by_var[v])
-            out[label][v] = (f"{df['frame_pos_cm'].mean():.2f} cm / {df['frame_rot_deg'].mean():.1f}° "
-                             f"({df['frame_accepted'].mean():.0%} accepted, n={len(df)})")
+            text = (f"all reads {df['frame_pos_cm'].mean():.2f} cm / {df['frame_rot_deg'].mean():.1f}°; "
+                    f"{df['frame_accepted'].mean():.0%} accepted")
+            if "frame_pos_cm_accepted" in df and df["frame_pos_cm_accepted"].notna().any():
+                text += (f": {df['frame_pos_cm_accepted'].mean():.2f} cm / "
+                         f"{df['frame_rot_deg_accepted'].mean():.1f}°")
+            out[label][v] = text + f" (n={len(df)} episodes)"
     return pd.DataFrame.from_dict(out, orient="index")
 
 

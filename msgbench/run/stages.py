@@ -190,11 +190,15 @@ class MeasuredSource:
         return out
 
     def episode_errors(self) -> dict[str, float]:
-        if not self.errors:
-            return dict(frame_pos_cm=float("nan"), frame_rot_deg=float("nan"), frame_accepted=float("nan"))
-        pos, rot, ok = zip(*self.errors)
-        return dict(frame_pos_cm=sum(pos) / len(pos), frame_rot_deg=sum(rot) / len(rot),
-                    frame_accepted=sum(ok) / len(ok))
+        """Mean errors over every read (what the policy got, fallbacks included) and over
+        the accepted reads alone, and the share of reads accepted."""
+        import numpy as np
+
+        e = np.array(self.errors, dtype=float).reshape(-1, 3)
+        ok = e[:, 2] > 0
+        mean = lambda x: float(x.mean()) if len(x) else float("nan")  # noqa: E731
+        return dict(frame_pos_cm=mean(e[:, 0]), frame_rot_deg=mean(e[:, 1]), frame_accepted=mean(e[:, 2]),
+                    frame_pos_cm_accepted=mean(e[ok, 0]), frame_rot_deg_accepted=mean(e[ok, 1]))
 
 
 def keypoint_source(cell: Cell, spec, demos):
