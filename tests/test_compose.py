@@ -32,16 +32,6 @@ from msgbench.policy.units import Normalizer
 D = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One torch thread, as in the benchmarks: on the shared 2-core machine two threads per
-    process made small ops up to 20x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def gaussian_field(m, s, c, *, logvar=None, progress=None):
     """Exact FM field of N(m, s) per velocity dim [x,y,z, rx,ry,rz, g] from prior N(0, c^2)."""
     m, s, c = (torch.as_tensor(a, dtype=D).expand(7) for a in (m, s, c))
