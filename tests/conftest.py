@@ -5,6 +5,18 @@ import pytest
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """One torch thread, as in the benchmarks: on the shared 2-core machine two threads per
+    process made small ops up to 20x slower."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def demo_cache(tmp_path_factory):
     """A cache root of this test session: demos recorded once and shared by tests."""

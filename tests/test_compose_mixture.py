@@ -28,14 +28,6 @@ D = torch.float64
 COMPOSERS = ["ensemble", "flow", "mcmc", "mcmc_matched_steps"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def as_tangent(z):
     """(..., 8) state -> (..., 7) [pos, Log(q), gripper]."""
     return torch.cat([z[..., :3], g.quat_log(z[..., 3:7]), z[..., 7:]], -1)

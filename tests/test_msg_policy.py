@@ -12,16 +12,6 @@ from msgbench.policy.train import build_stream
 from tests.test_policy_parts import synthetic_samples
 
 DT = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One torch thread, as in the benchmarks: on the shared 2-core machine two threads per
-    process made small ops up to 20x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 CFG = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), var_bins=4)
 
 
