@@ -62,7 +62,7 @@ import json, os, time
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 t = time.perf_counter()
 import ray
-ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
+ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
 @ray.remote
 def add(a, b):
     return a + b
