@@ -58,7 +58,7 @@ def _error_text(e: BaseException) -> str:
 
 class _Driver:
     def __init__(self, plan: Plan, suite_dir: Path, cache: Path | None, threads: int, retries: int,
-                 log: EventLog, progress):
+                 log: EventLog, progress, streams: list[StreamJob]):
         import ray
 
         from msgbench.run import stages
@@ -75,6 +75,9 @@ class _Driver:
         self.failed: dict[str, str] = {}  # demo key or stream id -> error
         self.pending: dict[Any, tuple[str, Any, float]] = {}
         self.local_demos: dict[str, Any] = {}
+        self.streams_of: dict[str, list[StreamJob]] = {}  # demo key -> the streams trained on it
+        for job in streams:
+            self.streams_of.setdefault(job.demos.key, []).append(job)
 
     # demos -------------------------------------------------------------------------
     def start_demos(self, keys: set[str]) -> None:
@@ -82,11 +85,16 @@ class _Driver:
             job = self.plan.demo_jobs[key]
             path = job.path(self.cache)
             if (path / "manifest.json").is_file():
-                self.demo_ref[key] = self.ray.put(pack_folder(path))
+                self.demos_ready(key, pack_folder(path))
                 self.progress.advance("demos")
             else:
                 ref = self.record.remote(job, self.threads)
                 self.pending[ref] = ("demos", key, time.time())
+
+    def demos_ready(self, key: str, files) -> None:
+        """Share the demo set with the workers and start the streams trained on it."""
+        self.demo_ref[key] = self.ray.put(files)
+        self.start_streams(self.streams_of.get(key, []))
 
     def _demos(self, key: str):
         from msgbench.data.demos import load_demo_set
@@ -103,9 +111,7 @@ class _Driver:
         return job.path(m, self.cache)
 
     def start_streams(self, jobs: list[StreamJob]) -> None:
-        for job in jobs:
-            if job.id in self.stream_ref or job.id in self.failed or job.id in self._pending_ids("streams"):
-                continue
+        for job in jobs:  # each job once: called when its demo set becomes ready
             path = self.stream_path(job)
             if path.is_file():
                 self.stream_ref[job.id] = self.ray.put(path.read_bytes())
@@ -114,9 +120,6 @@ class _Driver:
             else:
                 ref = self.train.remote(job, self.demo_ref[job.demos.key], self.threads)
                 self.pending[ref] = ("streams", job.id, time.time())
-
-    def _pending_ids(self, kind: str) -> set:
-        return {v[1] for v in self.pending.values() if v[0] == kind}
 
     # cells -------------------------------------------------------------------------------
     def cell_blocker(self, cell: Cell) -> str | None:
@@ -148,8 +151,8 @@ class _Driver:
         if kind == "demos":
             job = self.plan.demo_jobs[ident]
             write_folder(out, job.path(self.cache))
-            self.demo_ref[ident] = self.ray.put(out)
             self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds)
+            self.demos_ready(ident, out)
         elif kind == "streams":
             blob, info = out
             job = self.plan.stream_jobs[ident]
@@ -235,12 +238,11 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     done = failed = 0
     try:
         with bar.bar:
-            d = _Driver(plan, suite_dir, cache, threads, plan.suite.run.max_retries, log, bar)
+            d = _Driver(plan, suite_dir, cache, threads, plan.suite.run.max_retries, log, bar,
+                        list(streams.values()))
             d.start_demos(demo_keys)
             waiting = list(todo)
             while waiting or d.pending:
-                for job_key in list(d.demo_ref):  # streams whose demos are ready
-                    d.start_streams([j for j in streams.values() if j.demos.key == job_key])
                 still = []
                 for cell in waiting:
                     why = d.cell_blocker(cell)

@@ -93,8 +93,9 @@ def build_policy(cell: Cell, streams, demos):
                      eta=m.eta, sample_matching=m.sample_matching, **extra)
 
 
-def _trace(episode, spec, cell: Cell, index: int) -> tuple[str, bytes] | None:
-    """The episode's Rerun recording, as bytes; None if the viewer package is absent."""
+def _trace(episode, spec, cell: Cell, index: int) -> Files | None:
+    """The episode's trace files (Rerun recording and its sidecar); None if the viewer
+    package is absent."""
     import tempfile
 
     try:
@@ -107,8 +108,7 @@ def _trace(episode, spec, cell: Cell, index: int) -> tuple[str, bytes] | None:
         record_episode(episode, spec, Path(root) / name, stream_labels=labels,
                        meta=dict(cell=cell.key, method=cell.method.label(), task=spec.name,
                                  seed=cell.seed, demos=cell.n_demos))
-        files = {str(p.relative_to(root)): p.read_bytes() for p in sorted(Path(root).rglob("*")) if p.is_file()}
-    return name, files
+        return pack_folder(Path(root))
 
 
 def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
@@ -157,7 +157,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
                     rows[-1]["trace_error"] = traceback.format_exc(limit=3)
                     out = None
                 if out is not None:
-                    traces.update(out[1])
+                    traces.update(out)
     finally:
         env.close()
     return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0)

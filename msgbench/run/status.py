@@ -63,5 +63,3 @@ def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:
     console.print(table)
     return counts
 
-
-__all__ = ["make_plan", "print_status", "stream_cached", "work_left"]
