@@ -26,10 +26,10 @@ class HoldPolicy:
     def __init__(self, horizon: int = 16):
         self.horizon = horizon
 
-    def reset(self) -> None:
+    def reset(self, seeds=None) -> None:
         pass
 
-    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
+    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
         B = ee_pose.shape[0]
         return Chunk(poses=ee_pose[:, None].expand(B, self.horizon, 7),
                      gripper=torch.ones(B, self.horizon, dtype=ee_pose.dtype),

@@ -85,7 +85,7 @@ def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode()
     carried = policy.virtual.clone()
     assert torch.allclose(carried[:, 1:], parts[:, 1:, 8])  # element T_a of each particle's chunk
     assert torch.equal(first.poses, parts[:, 0])  # the lead particle is executed
-    lead_pose = policy._virtual_poses(ee)  # what the next call conditions on
+    lead_pose = policy._virtual_poses(ee, torch.tensor([0]))  # what the next call conditions on
     assert torch.equal(lead_pose[:, 0], ee)  # the lead: the true pose
     assert torch.equal(lead_pose[:, 1:], carried[:, 1:])  # the others: their carried virtual poses
     policy.reset()

@@ -52,12 +52,13 @@ from msgbench.compose.reference import (
     weighted_state_mean,
 )
 from msgbench.compose.weights import make_weighting
+from msgbench.policy import rng
 
 IMPLS = ("fused", "reference")
 
 
 def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, *,
-            generator: torch.Generator | None = None, impl: str = "fused", **overrides) -> ComposeResult:
+            generator: rng.Generator = None, impl: str = "fused", **overrides) -> ComposeResult:
     """Compose F >= 2 streams into one world-frame sample.
 
     Args:
@@ -65,7 +66,8 @@ def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, 
         weighting: a weighting name (``weights.WEIGHTINGS``), a ``Weighting``, or fixed
             weights (F,) / (..., F, G), G in {1, 2, 6, 7}.
         cfg: a ComposeConfig; keyword overrides replace its fields.
-        generator: seeds every draw (prior noise, Langevin noise).
+        generator: seeds every draw (prior noise, Langevin noise): a torch.Generator, or
+            ``rng.EpisodeGenerators`` with one generator per env row (batch-independent draws).
         impl: "fused" (default; streams that are not FrameStreams fall back to the
             reference) or "reference".
 

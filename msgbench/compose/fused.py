@@ -29,6 +29,7 @@ from msgbench.compose.batched import evaluate_fields
 from msgbench.compose.config import ComposeResult
 from msgbench.compose.streams import FrameStream, MixturePrior
 from msgbench.compose.weights import Weighting, WeightInputs
+from msgbench.policy import rng
 
 
 def supports(streams) -> bool:
@@ -126,7 +127,7 @@ def _prior_sample(prior, K: int, generator) -> torch.Tensor:
     ``kernels``. (B, K, T, 8) model units."""
     m = prior.pick(K, generator) if isinstance(prior, MixturePrior) else prior.mean[:, None]
     B, _, T, _ = m.shape
-    eps = torch.randn(B, K, T, 7, generator=generator, dtype=prior.dtype)
+    eps = rng.randn(B, K, T, 7, generator=generator, dtype=prior.dtype)
     q = k.quat_mul(m[..., 3:7], k.quat_exp(prior.rot_std * eps[..., 3:6]))
     return torch.cat([m[..., :3] + prior.pos_std * eps[..., :3], q, m[..., 7:] + prior.grip_std * eps[..., 6:]], -1)
 
@@ -320,7 +321,7 @@ def _corrector(fields: _Fields, cfg, Z, t: float, scores: _Scores, std, generato
         v, prog, lv = fields.world(Z, t)
         w_score, _ = fields.weights(Z, v, t, prog, lv)
         score = (w_score * scores(Z, v, t, scale)).sum(-2, keepdim=True)  # (B, K, T, 1, 7)
-        eps = torch.randn(*Z.shape[:-1], 7, generator=generator, dtype=out).to(fields.dtype)
+        eps = rng.randn(*Z.shape[:-1], 7, generator=generator, dtype=out).to(fields.dtype)
         Z = k.euler(Z, h * score + (eps.unsqueeze(-2) @ noise).squeeze(-2), 1.0)
     return Z
 

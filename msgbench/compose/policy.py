@@ -16,7 +16,8 @@ from msgbench.compose.composers import ComposeConfig, compose
 from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
 from msgbench.data.dataset import resolve_frame
-from msgbench.policy.api import Chunk
+from msgbench.policy import rng
+from msgbench.policy.api import Chunk, episode_rows
 from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs
 from msgbench.policy.stream import StreamModel
 
@@ -57,7 +58,9 @@ class MSGPolicy:
         weighting: a schedule, logvar_6d/2d, particle_6d/2d, or fixed weights.
         config: further ComposeConfig fields (steps, particles, mcmc_steps, eta, ...).
         normalise_weights: False gives the plain score sum (the true product) under MCMC.
-        seed: seeds every draw at each reset, so episodes are reproducible.
+        seed: seeds every draw at each reset, so episodes are reproducible; with
+            ``reset(seeds)`` each episode draws from its own generator (``policy.rng``), so
+            its result does not depend on its batch.
         start_poses: (N, 7) world EE start poses of the training demos, from which the
             particle population's virtual poses are drawn at each reset (K > 1).
         exec_horizon: T_a; each particle's virtual pose for the next call is its own
@@ -82,8 +85,10 @@ class MSGPolicy:
         self.weighting = make_weighting(weighting, normalise=normalise_weights)
         self.seed, self.impl = seed, impl
         self.start_poses, self.exec_horizon = start_poses, exec_horizon
-        self.virtual: torch.Tensor | None = None  # (B, K, 7) world virtual EE poses
-        self.generator = torch.Generator()
+        self.virtual: torch.Tensor | None = None  # (N, K, 7) world virtual EE poses per episode
+        self.virtual_ready: torch.Tensor | None = None  # (N,) drawn yet this episode
+        self.episodes: int | None = None  # N, from reset(seeds); None: the first call's batch
+        self.generator: rng.Generator = None
         self._single = [SingleStreamPolicy([s[0]], steps=steps) if len(s) == 1 else None for s in skills]
         self.reset()
 
@@ -97,16 +102,22 @@ class MSGPolicy:
                          steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed,
                          start_poses=self.start_poses, exec_horizon=self.exec_horizon, impl=self.impl, **cfg)
 
-    def reset(self) -> None:
-        self.generator.manual_seed(self.seed)
-        self.virtual = None
+    def reset(self, seeds=None) -> None:
+        if seeds is None:
+            self.generator = torch.Generator()
+            self.generator.manual_seed(self.seed)
+        else:
+            self.generator = rng.EpisodeGenerators.seeded(self.seed, seeds)
+        self.episodes = None if seeds is None else len(seeds)
+        self.virtual = self.virtual_ready = None
         for single in self._single:
             if single is not None:
                 single.generator = self.generator
 
     @torch.no_grad()
-    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
+    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
         B, T = ee_pose.shape[0], self.skills[0][0].cfg.horizon
+        envs = episode_rows(envs, B)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         diag: dict = {}
@@ -115,10 +126,11 @@ class MSGPolicy:
             rows = (skill.clamp(max=len(self.skills) - 1) == k).nonzero().flatten()
             held = {n: p[rows] for n, p in frames.items()}
             if self._single[k] is not None:  # one stream: straight through
-                chunk = self._single[k].predict(ee_pose[rows], held, gripper[rows], skill=skill[rows] * 0)
+                chunk = self._single[k].predict(ee_pose[rows], held, gripper[rows], skill=skill[rows] * 0,
+                                                envs=envs[rows])
                 poses[rows], grip[rows], prog[rows] = chunk.poses, chunk.gripper, chunk.progress
                 continue
-            virtual = self._virtual_poses(ee_pose)[rows] if self.cfg.particles > 1 else None
+            virtual = self._virtual_poses(ee_pose[rows], envs[rows]) if self.cfg.particles > 1 else None
             streams = []
             for model in self.skills[k]:
                 frame, ee_local, context = _stream_inputs(model, ee_pose[rows], held)
@@ -130,10 +142,11 @@ class MSGPolicy:
                     ctx_k = None if context is None else context[:, None].expand(-1, Kp, -1, -1).flatten(0, 1)
                     cond = model.condition(local_v.flatten(0, 1), grip_k, ctx_k).reshape(len(rows), Kp, -1)
                 streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond))
-            out = compose(streams, self.weighting, self.cfg, generator=self.generator, impl=self.impl)
+            out = compose(streams, self.weighting, self.cfg, generator=rng.rows(self.generator, envs[rows]),
+                          impl=self.impl)
             if virtual is not None:
                 idx = min(self.exec_horizon, out.state.shape[2] - 1)
-                self.virtual[rows] = out.state[:, :, idx, :7]
+                self.virtual[envs[rows]] = out.state[:, :, idx, :7]
             lead = out.state[:, 0]  # (b, T, 8) world
             poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
             grip[rows] = binary_gripper(lead[..., 7])
@@ -169,15 +182,23 @@ class MSGPolicy:
                 diag[key] = value
         return diag
 
-    def _virtual_poses(self, ee_pose: torch.Tensor) -> torch.Tensor:
-        """(B, K, 7): particle 0 is the true EE pose; the others carry their virtual poses,
-        drawn from the demos' start poses at the first call of an episode."""
-        B, K = ee_pose.shape[0], self.cfg.particles
-        if self.virtual is None or self.virtual.shape[:2] != (B, K):
+    def _virtual_poses(self, ee_pose: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
+        """(b, K, 7) for the episodes ``envs`` (b,): particle 0 is the true EE pose (b, 7); the
+        others carry their virtual poses, drawn from the demos' start poses (each episode
+        from its own generator) at the episode's first call."""
+        K = self.cfg.particles
+        N = self.episodes or int(envs.max()) + 1
+        if self.virtual is None or self.virtual.shape[0] < N:
+            self.virtual = ee_pose.new_zeros(N, K, 7)
+            self.virtual_ready = torch.zeros(N, dtype=torch.bool)
+        new = ~self.virtual_ready[envs]
+        if bool(new.any()):
+            fresh = envs[new]
             if self.start_poses is not None:
-                idx = torch.randint(len(self.start_poses), (B, K), generator=self.generator)
-                self.virtual = self.start_poses.to(ee_pose.dtype)[idx]
+                idx = rng.randint(len(self.start_poses), (len(fresh), K), generator=rng.rows(self.generator, fresh))
+                self.virtual[fresh] = self.start_poses.to(ee_pose.dtype)[idx]
             else:
-                self.virtual = ee_pose[:, None].expand(B, K, 7).clone()
-        self.virtual[:, 0] = ee_pose
-        return self.virtual
+                self.virtual[fresh] = ee_pose[new][:, None].expand(-1, K, 7)
+            self.virtual_ready[fresh] = True
+        self.virtual[envs, 0] = ee_pose
+        return self.virtual[envs]

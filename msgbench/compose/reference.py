@@ -15,6 +15,7 @@ import msgbench.geometry as g
 from msgbench.compose.config import ComposeResult
 from msgbench.compose.streams import MixturePrior, StreamEval
 from msgbench.compose.weights import Weighting, WeightInputs
+from msgbench.policy import rng
 from msgbench.policy.flow import euler_step, time_grid
 
 
@@ -193,7 +194,7 @@ def _corrector(streams, weighting, cfg, Z, t, mu, std, generator) -> torch.Tenso
         v, prog, lv = _stack(_evaluate(streams, Z, t))
         w_score, _ = _weights(weighting, Z, t, v, prog, lv, F)
         score = (w_score * _scores(Z, v, t, mu, std, c)).sum(-2, keepdim=True)  # (B, K, T, 1, 7)
-        eps = torch.randn(*Z.shape[:-1], 7, generator=generator, dtype=Z.dtype)
+        eps = rng.randn(*Z.shape[:-1], 7, generator=generator, dtype=Z.dtype)
         frame = getattr(streams[0], "frame", None)
         if frame is not None:  # noise drawn in the source frame: the sampler stays equivariant
             eps = g.velocity_to_world(eps, frame[:, None, None, None].to(Z.dtype))

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 
 import msgbench.geometry as g
+from msgbench.policy import rng
 from msgbench.policy.flow import join, split
 from msgbench.policy.units import Normalizer
 
@@ -68,10 +69,10 @@ class GaussianPrior:
     def dtype(self) -> torch.dtype:
         return self.mean.dtype
 
-    def sample(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws."""
         B, T, _ = self.mean.shape
-        eps = torch.randn(B, K, T, 7, generator=generator, dtype=self.mean.dtype)
+        eps = rng.randn(B, K, T, 7, generator=generator, dtype=self.mean.dtype)
         return _draw(self.mean[:, None], eps, self)
 
 
@@ -95,18 +96,18 @@ class MixturePrior:
     def dtype(self) -> torch.dtype:
         return self.means.dtype
 
-    def pick(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def pick(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """(B, K, T, 8): the mean of one uniformly drawn component per (env, particle)."""
         B, M = self.means.shape[:2]
         if M == 1:  # no index draw: one component then draws exactly as GaussianPrior
             return self.means[:, :1].expand(B, K, *self.means.shape[2:])
-        idx = torch.randint(M, (B, K), generator=generator)
+        idx = rng.randint(M, (B, K), generator=generator)
         return self.means[torch.arange(B)[:, None], idx]
 
-    def sample(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws: a component index, then its Gaussian noise."""
         mean = self.pick(K, generator)
-        eps = torch.randn(*mean.shape[:-1], 7, generator=generator, dtype=mean.dtype)
+        eps = rng.randn(*mean.shape[:-1], 7, generator=generator, dtype=mean.dtype)
         return _draw(mean, eps, self)
 
 
@@ -182,7 +183,7 @@ class FrameStream:
         )
 
     # ------------------------------------------------------------ prior
-    def sample_prior_world(self, K: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample_prior_world(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """K draws (B, K, T, 8) from this stream's prior, mapped to world."""
         return self.to_world(self.prior.sample(K, generator))
 

@@ -197,24 +197,42 @@ class KeypointFrameSource:
         self.last_good = {}
         self.diagnostics = []
 
-    def read(self, env, names: Sequence[str]) -> dict[str, torch.Tensor]:
-        """World poses (B, 7) float64 of the named frames; one render for all of them."""
+    def read(self, env, names: Sequence[str], rows: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
+        """World poses (len(rows), 7) float64 of the named frames in the episodes ``rows``
+        (default: every sub-scene of ``env``); one render per episode for all the frames.
+
+        ``env`` is a rollout batch (``tasks.batch``: ``locate(row) -> (env, index)``) or a
+        plain env. Each row keeps its own last good frame, so an episode's estimates do
+        not depend on the other rows."""
+        locate = getattr(env, "locate", None)
+        if locate is None:  # a plain env: its sub-scenes are the rows
+            plain = env
+            locate = lambda row: (plain, row)  # noqa: E731
+            if rows is None:
+                rows = range(int(getattr(env.unwrapped, "num_envs", 1)))
+        elif rows is None:
+            rows = range(env.num_envs)
+        rows = [int(r) for r in rows]
         perceived = [n for n in names if n in self.references]
         out: dict[str, torch.Tensor] = {}
-        record: dict[str, Any] = {"frames": {}}
+        record: dict[str, Any] = {"frames": {}, "rows": rows}
         if perceived:
-            t0 = time.perf_counter()
-            frames = capture(env, self.camera_uid)
-            record["render_ms"] = 1000 * (time.perf_counter() - t0)
-            record["describe_ms"], record["fit_ms"] = 0.0, 0.0
-            per_env = [self.estimate(f, perceived, b, record) for b, f in enumerate(frames)]
+            record["render_ms"], record["describe_ms"], record["fit_ms"] = 0.0, 0.0, 0.0
+            per_env = []
+            for row in rows:
+                scene, index = locate(row)
+                t0 = time.perf_counter()
+                frame = capture(scene, self.camera_uid)[index]
+                record["render_ms"] += 1000 * (time.perf_counter() - t0)
+                per_env.append(self.estimate(frame, perceived, row, record))
             for name in perceived:
                 out[name] = torch.as_tensor(np.stack([e[name].pose for e in per_env]), dtype=torch.float64)
                 record["frames"][name] = [e[name].summary() for e in per_env]
         for name in names:
             if name not in out:
-                out[name] = self.spec.frames[name](env).to(torch.float64)
-                record["frames"][name] = [{"source": "ground_truth"}] * out[name].shape[0]
+                out[name] = torch.cat([self.spec.frames[name](locate(r)[0]).to(torch.float64)[locate(r)[1]][None]
+                                       for r in rows])
+                record["frames"][name] = [{"source": "ground_truth"}] * len(rows)
         self.diagnostics.append(record)
         return out
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import torch
@@ -36,12 +37,30 @@ class Chunk:
 
 
 class Policy(Protocol):
-    """What the rollout loop calls. ``skill`` is the index of the current skill."""
+    """What the rollout loop calls.
 
-    def reset(self) -> None: ...
+    ``reset(seeds)`` starts one episode per seed (the env reset seeds, in batch order);
+    every random draw of episode b then comes from its own generator, seeded from (the
+    policy's seed, seeds[b]), so an episode's result does not depend on its batch.
+    ``reset()`` without seeds keeps one generator for the whole batch.
+    """
+
+    def reset(self, seeds: Sequence[int] | None = None) -> None: ...
 
     def predict(self, ee_pose: torch.Tensor, frames: dict[str, torch.Tensor], gripper: torch.Tensor,
-                *, skill: int) -> Chunk:
-        """ee_pose: (B, 7) world; frames: name -> (B, 7) world, the skill's frames as read by
-        the rollout; gripper: (B,) last commanded gripper. Returns a Chunk of T_p >= T_a."""
+                *, skill: torch.Tensor, envs: torch.Tensor | None = None) -> Chunk:
+        """ee_pose: (b, 7) world; frames: name -> (b, 7) world, the skills' frames as read by
+        the rollout; gripper: (b,) last commanded gripper; skill: (b,) skill index per env;
+        envs: (b,) which episodes of the last reset these rows are (default: all, in order;
+        the rollout passes the envs still running). Returns a Chunk of T_p >= T_a."""
         ...
+
+
+def episode_rows(envs: torch.Tensor | None, b: int) -> torch.Tensor:
+    """(b,) episode index of each input row: ``envs``, or 0..b-1 when every episode is there."""
+    if envs is None:
+        return torch.arange(b)
+    envs = torch.as_tensor(envs, dtype=torch.long).reshape(-1)
+    if len(envs) != b:
+        raise ValueError(f"envs names {len(envs)} episodes for {b} input rows")
+    return envs

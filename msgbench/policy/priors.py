@@ -20,6 +20,7 @@ import dataclasses
 import torch
 
 import msgbench.geometry as g
+from msgbench.policy import rng
 from msgbench.policy.flow import join
 from msgbench.policy.units import Normalizer
 
@@ -57,11 +58,11 @@ class MixtureData:
 
 
 def _rot_noise(shape, std: float, gen, dtype) -> torch.Tensor:
-    return g.quat_exp(std * torch.randn(*shape, 3, generator=gen, dtype=dtype))
+    return g.quat_exp(std * rng.randn(*shape, 3, generator=gen, dtype=dtype))
 
 
 def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, grip_now: torch.Tensor,
-                 horizon: int, *, generator: torch.Generator | None = None,
+                 horizon: int, *, generator: rng.Generator = None,
                  mixture: MixtureData | None = None) -> torch.Tensor:
     """Draw z0 (B, T, 8) in model units.
 
@@ -73,7 +74,7 @@ def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, gri
     """
     B, dt = ee_local.shape[0], ee_local.dtype
     shape = (B, horizon)
-    noise = lambda *s: torch.randn(*s, generator=generator, dtype=dt)  # noqa: E731
+    noise = lambda *s: rng.randn(*s, generator=generator, dtype=dt)  # noqa: E731
     if cfg.kind == "pose":
         center = norm.to_model("position", ee_local[:, :3])[:, None]
         pos = center + (cfg.pos_std / norm.alpha) * noise(*shape, 3)
@@ -86,7 +87,7 @@ def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, gri
                     noise(*shape, 1))
     if mixture is None:
         raise ValueError("the mixture prior needs MixtureData from the demos")
-    idx = torch.randint(len(mixture.frames), (B,), generator=generator)
+    idx = rng.randint(len(mixture.frames), (B,), generator=generator)
     frame = mixture.frames[idx].to(dt)[:, None]  # (B, 1, 7)
     c = mixture.center.to(dt)
     world_pos = c[:3] + mixture.pos_std * noise(*shape, 3)

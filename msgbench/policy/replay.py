@@ -7,7 +7,7 @@ import torch
 
 from msgbench.data.demos import Demo
 from msgbench.data.skills import progress, spans
-from msgbench.policy.api import Chunk
+from msgbench.policy.api import Chunk, episode_rows
 
 
 class DemoReplayPolicy:
@@ -15,7 +15,8 @@ class DemoReplayPolicy:
 
     Like a trained stream, it knows one skill at a time: chunks are padded with the
     skill's last action, and a skill switch jumps to the next skill's first action.
-    It assumes the rollout executes ``exec_horizon`` elements of each chunk.
+    It assumes the rollout executes ``exec_horizon`` elements of each chunk. Each episode
+    of a batch keeps its own place in the demo.
     """
 
     def __init__(self, demo: Demo, horizon: int = 16, exec_horizon: int = 8):
@@ -24,16 +25,22 @@ class DemoReplayPolicy:
         self.spans = spans(demo.skill)
         self.reset()
 
-    def reset(self) -> None:
-        self.t, self.skill = 0, 0
+    def reset(self, seeds=None) -> None:
+        self.place: dict[int, tuple[int, int]] = {}  # episode -> (skill, demo step)
 
-    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
-        k = min(int(skill[0]), len(self.spans) - 1)
-        start, end = self.spans[k]
-        if k != self.skill:
-            self.skill, self.t = k, start
-        idx = np.minimum(np.arange(self.t, self.t + self.horizon), end - 1)
-        self.t += self.exec_horizon
-        as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)[None]  # noqa: E731
+    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
+        envs = episode_rows(envs, ee_pose.shape[0])
+        idx = np.stack([self._next(int(e), int(k)) for e, k in zip(envs, skill)])
+        as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
         return Chunk(poses=as_t(self.demo.target_pose[idx]), gripper=as_t(self.demo.gripper[idx]),
                      progress=as_t(self.progress[idx]))
+
+    def _next(self, episode: int, skill: int) -> np.ndarray:
+        """The demo steps (T_p,) of this episode's next chunk."""
+        k = min(skill, len(self.spans) - 1)
+        start, end = self.spans[k]
+        held, t = self.place.get(episode, (0, 0))
+        if k != held:
+            t = start
+        self.place[episode] = (k, t + self.exec_horizon)
+        return np.minimum(np.arange(t, t + self.horizon), end - 1)

@@ -6,7 +6,8 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.data.dataset import resolve_frame
-from msgbench.policy.api import Chunk
+from msgbench.policy import rng
+from msgbench.policy.api import Chunk, episode_rows
 from msgbench.policy.stream import StreamModel
 
 
@@ -29,21 +30,27 @@ class SingleStreamPolicy:
     Args:
         streams: one trained stream per skill, in skill order.
         steps: Euler steps per sample.
-        seed: seeds the prior noise at every reset, so episodes are reproducible.
+        seed: seeds the prior noise at every reset, so episodes are reproducible; with
+            ``reset(seeds)`` each episode draws from its own generator (``policy.rng``).
     """
 
     def __init__(self, streams: list[StreamModel], *, steps: int = 10, seed: int = 0):
         if not streams:
             raise ValueError("a SingleStreamPolicy needs one stream per skill")
         self.streams, self.steps, self.seed = streams, steps, seed
-        self.generator = torch.Generator()
+        self.generator: rng.Generator = None
         self.reset()
 
-    def reset(self) -> None:
-        self.generator.manual_seed(self.seed)
+    def reset(self, seeds=None) -> None:
+        if seeds is None:
+            self.generator = torch.Generator()
+            self.generator.manual_seed(self.seed)
+        else:
+            self.generator = rng.EpisodeGenerators.seeded(self.seed, seeds)
 
-    def predict(self, ee_pose, frames, gripper, *, skill) -> Chunk:
+    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
         B, T = ee_pose.shape[0], self.streams[0].cfg.horizon
+        envs = episode_rows(envs, B)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         for k in torch.unique(skill).tolist():
@@ -52,7 +59,7 @@ class SingleStreamPolicy:
             held = {n: p[rows] for n, p in frames.items()}
             frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
             z1, heads = model.sample(ee_local, gripper[rows], steps=self.steps, context=context,
-                                     generator=self.generator)
+                                     generator=rng.rows(self.generator, envs[rows]))
             local, gr = model.to_local_poses(z1)
             poses[rows] = g.to_world(local, frame[:, None])
             grip[rows] = binary_gripper(gr)

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 import msgbench.geometry as g
+from msgbench.policy import rng
 from msgbench.policy.flow import integrate, join, split
 from msgbench.policy.network import NetConfig, build_network
 from msgbench.policy.priors import MixtureData, PriorConfig, sample_prior
@@ -157,7 +158,7 @@ class StreamModel(nn.Module):
         return torch.sigmoid(heads[..., 0]), heads[..., 1:]
 
     def prior_sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor,
-                     generator: torch.Generator | None = None) -> torch.Tensor:
+                     generator: rng.Generator = None) -> torch.Tensor:
         """z0 (B, T, 8) in model units from this stream's own prior."""
         return sample_prior(self.cfg.prior, self.norm, ee_local, grip_now, self.cfg.horizon,
                             generator=generator, mixture=self.mixture)
@@ -165,7 +166,7 @@ class StreamModel(nn.Module):
     @torch.no_grad()
     def sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor, *, steps: int,
                context: torch.Tensor | None = None, z0: torch.Tensor | None = None,
-               generator: torch.Generator | None = None) -> tuple[torch.Tensor, StreamOutput]:
+               generator: rng.Generator = None) -> tuple[torch.Tensor, StreamOutput]:
         """Integrate the flow from z0 (its own prior by default).
 
         Returns:

@@ -116,8 +116,8 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files."""
     from msgbench.data.skills import skill_timeouts
     from msgbench.policy.checkpoint import load_stream
-    from msgbench.tasks.env import make_env
-    from msgbench.tasks.rollout import RolloutConfig, run_episode
+    from msgbench.tasks.env import make_envs
+    from msgbench.tasks.rollout import RolloutConfig, run_episodes
 
     _threads(threads)
     t0 = time.perf_counter()
@@ -138,63 +138,91 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     source, env_kwargs, variation = None, {}, dict(cell.variation_options)
     if cell.method.frames != "sim":
         source, env_kwargs, variation = keypoint_source(cell, spec, demos)
-    env = make_env(spec, variation=variation or None, **env_kwargs)
-    rows, traces = [], {}
+    seeds = list(cell.eval_seeds)
+    size = batch_size(ev.get("batch"), len(seeds), camera=source is not None)
+    cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
+                        max_steps=ev["max_steps"], record_objects=True, record_chunks=True)
+    rows, traces, envs = [], {}, None
     try:
-        for i, seed in enumerate(cell.eval_seeds):
-            traced = i < cell.trace_episodes
-            cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                                max_steps=ev["max_steps"], record_objects=traced, record_chunks=traced)
-            ep = run_episode(spec, env, policy, seed, cfg, frame_source=source)
-            rows.append(dict(episode=i, seed=seed, success=bool(ep.success), steps=int(ep.steps),
-                             wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
-            if source is not None:
-                rows[-1].update(source.episode_errors())
-            if traced:
-                try:
-                    out = _trace(ep, spec, cell, i)
-                except Exception:  # a trace must never cost the episode's result
-                    rows[-1]["trace_error"] = traceback.format_exc(limit=3)
-                    out = None
-                if out is not None:
-                    traces.update(out)
+        for start in range(0, len(seeds), size):
+            batch = seeds[start:start + size]
+            if envs is None or envs.num_envs != len(batch):  # the envs are reused by the next batch
+                if envs is not None:
+                    envs.close()
+                envs = make_envs(spec, len(batch), variation=variation or None, **env_kwargs)
+            traced = [i for i in range(len(batch)) if start + i < cell.trace_episodes]
+            episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced)
+            for i, ep in enumerate(episodes):
+                rows.append(dict(episode=start + i, seed=ep.seed, success=bool(ep.success), steps=int(ep.steps),
+                                 wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
+                if source is not None:
+                    rows[-1].update(source.episode_errors(i))
+                if i in traced:
+                    try:
+                        out = _trace(ep, spec, cell, start + i)
+                    except Exception:  # a trace must never cost the episode's result
+                        rows[-1]["trace_error"] = traceback.format_exc(limit=3)
+                        out = None
+                    if out is not None:
+                        traces.update(out)
     finally:
-        env.close()
-    return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0)
+        if envs is not None:
+            envs.close()
+    return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0, batch=size)
+
+
+# One worker's episodes in flight at once. Memory is not what limits it: a state-only CPU
+# env adds about 1 MB, a camera env (keypoint frames) about 12 MB, and an episode's
+# diagnostics a few MB (measured, README "Batched evaluation"); 64 episodes stay well
+# under 2 GB. Past 32 the stream networks no longer get cheaper per sample on a CPU core.
+MAX_BATCH = 64
+MAX_BATCH_CAMERA = 16
+
+
+def batch_size(asked: int | None, episodes: int, *, camera: bool = False) -> int:
+    """The episodes run together: the suite's ``eval.batch``, else all the cell's episodes,
+    capped (MAX_BATCH; MAX_BATCH_CAMERA with rendered cameras)."""
+    cap = MAX_BATCH_CAMERA if camera else MAX_BATCH
+    return max(1, min(episodes, asked if asked is not None else cap))
 
 
 class MeasuredSource:
     """A keypoint frame source that also reads the simulator's ground truth at every read,
-    for the frame-estimation error (cm, degrees up to the objects' symmetry) per episode."""
+    for the frame-estimation error (cm, degrees up to the objects' symmetry) per episode
+    (per batch row)."""
 
     def __init__(self, inner, symmetry: str):
         self.inner, self.symmetry = inner, symmetry
-        self.errors: list[tuple[float, float, bool]] = []
+        self.errors: dict[int, list[tuple[float, float, bool]]] = {}
 
     def reset(self, env, spec) -> None:
         self.inner.reset(env, spec)
-        self.spec, self.errors = spec, []
+        self.spec, self.errors = spec, {}
 
-    def read(self, env, names):
+    def read(self, env, names, rows=None):
         from msgbench.perception.metrics import frame_error
 
-        out = self.inner.read(env, names)
-        record = self.inner.diagnostics[-1]["frames"] if self.inner.diagnostics else {}
-        for name, pose in out.items():
-            kinds = [r.get("source") for r in record.get(name, [])]
-            if "ground_truth" in kinds:
-                continue
-            gt = self.spec.frames[name](env).to(torch.float64)
-            pos, rot = frame_error(pose.numpy(), gt.numpy(), self.symmetry)
-            self.errors.append((float(pos.mean()), float(rot.mean()), all(k == "estimate" for k in kinds)))
+        out = self.inner.read(env, names, rows)
+        record = self.inner.diagnostics[-1] if self.inner.diagnostics else {"frames": {}}
+        rows = record.get("rows", [0])
+        for name, poses in out.items():
+            kinds = [r.get("source") for r in record["frames"].get(name, [])]
+            for j, row in enumerate(rows):
+                if j < len(kinds) and kinds[j] == "ground_truth":
+                    continue
+                scene, index = env.locate(row) if hasattr(env, "locate") else (env, row)
+                gt = self.spec.frames[name](scene).to(torch.float64)[index]
+                pos, rot = frame_error(poses[j:j + 1].numpy(), gt[None].numpy(), self.symmetry)
+                ok = j < len(kinds) and kinds[j] == "estimate"
+                self.errors.setdefault(row, []).append((float(pos.mean()), float(rot.mean()), ok))
         return out
 
-    def episode_errors(self) -> dict[str, float]:
-        """Mean errors over every read (what the policy got, fallbacks included) and over
-        the accepted reads alone, and the share of reads accepted."""
+    def episode_errors(self, row: int = 0) -> dict[str, float]:
+        """Mean errors of episode ``row`` over every read (what the policy got, fallbacks
+        included) and over the accepted reads alone, and the share of reads accepted."""
         import numpy as np
 
-        e = np.array(self.errors, dtype=float).reshape(-1, 3)
+        e = np.array(self.errors.get(row, []), dtype=float).reshape(-1, 3)
         ok = e[:, 2] > 0
         mean = lambda x: float(x.mean()) if len(x) else float("nan")  # noqa: E731
         return dict(frame_pos_cm=mean(e[:, 0]), frame_rot_deg=mean(e[:, 1]), frame_accepted=mean(e[:, 2]),

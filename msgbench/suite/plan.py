@@ -120,7 +120,8 @@ class Cell:
             del method["frames"]
         out = dict(task=self.task.model_dump(), demos=self.demos.key, seed=self.seed, method=method,
                    streams=[[s.id for s in skill] for skill in self.streams],
-                   eval=self.eval, eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
+                   eval={k: v for k, v in self.eval.items() if k != "batch"},  # results do not depend on it
+                   eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
         if self.variation_options:
             out["variation"] = self.variation_options
         if self.method.frames != "sim":

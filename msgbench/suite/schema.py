@@ -138,6 +138,8 @@ class EvalOptions(Strict):
     max_steps: int | None = Field(None, ge=1, description="cap on env steps; default: the task's budget")
     frames: Literal["skill_start", "every_chunk"] = "skill_start"
     skill_timeouts: bool = True
+    batch: int | None = Field(None, ge=1, description="episodes run together in one worker; default: all the "
+                              "cell's episodes, capped (run.stages.MAX_BATCH). Results do not depend on it")
 
 
 class TraceOptions(Strict):

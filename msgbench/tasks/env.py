@@ -60,6 +60,29 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
     return env
 
 
+def make_envs(spec: TaskSpec, n: int, *, render: bool = False, variation: dict | None = None, **overrides: Any):
+    """``n`` episodes' envs as one batch the rollout drives (``tasks.batch``).
+
+    On ``physx_cpu`` (the default): n single-scene envs, :class:`~msgbench.tasks.batch.CpuEnvs`.
+    With ``sim_backend="physx_cuda"`` (in the task's ``env_kwargs`` or ``overrides``): one
+    env with ``num_envs=n``, :class:`~msgbench.tasks.batch.GpuEnvs`.
+
+    Raises:
+        RuntimeError: ``physx_cuda`` was asked for and torch sees no CUDA device.
+    """
+    from msgbench.tasks.batch import CpuEnvs, GpuEnvs
+
+    if n < 1:
+        raise ValueError(f"make_envs needs n >= 1 envs, got {n}")
+    backend = overrides.get("sim_backend", spec.env_kwargs.get("sim_backend", CPU_DEFAULTS["sim_backend"]))
+    if backend == "physx_cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"task {spec.name}: sim_backend 'physx_cuda' needs a CUDA GPU, and torch sees none "
+                               f"(torch {torch.__version__}); use 'physx_cpu' on this machine")
+        return GpuEnvs(make_env(spec, render=render, variation=variation, num_envs=n, **overrides))
+    return CpuEnvs([make_env(spec, render=render, variation=variation, **overrides) for _ in range(n)])
+
+
 def actor(name: str) -> FrameReader:
     """A FrameReader for the env attribute ``name`` (an actor or a link)."""
 

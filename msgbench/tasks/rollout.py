@@ -15,6 +15,7 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.policy.api import Chunk, Policy
+from msgbench.tasks.batch import CpuEnvs, as_batch
 from msgbench.tasks.env import root_pose, tcp_pose
 from msgbench.tasks.motion import DTYPE, GRIPPER_OPEN
 from msgbench.tasks.spec import EE_FRAME, TaskSpec
@@ -25,12 +26,17 @@ FRAME_RULES = ("skill_start", "every_chunk")
 
 
 class FrameSource(Protocol):
-    """Where object frame poses come from: the simulator, or a perception module."""
+    """Where object frame poses come from: the simulator, or a perception module.
 
-    def reset(self, env, spec: TaskSpec) -> None: ...
+    ``envs`` is the batch the rollout drives (``tasks.batch``); ``rows`` the episodes
+    (batch rows) to read, so a source keeps per-episode state (a last good frame) that
+    does not depend on the other rows.
+    """
 
-    def read(self, env, names: Sequence[str]) -> dict[str, torch.Tensor]:
-        """World poses (B, 7) float64 of the named object frames (never "EE")."""
+    def reset(self, envs, spec: TaskSpec) -> None: ...
+
+    def read(self, envs, names: Sequence[str], rows: Sequence[int]) -> dict[str, torch.Tensor]:
+        """World poses (len(rows), 7) float64 of the named object frames (never "EE")."""
         ...
 
 
@@ -40,16 +46,21 @@ class SimFrameSource:
     def __init__(self) -> None:
         self.spec: TaskSpec | None = None
 
-    def reset(self, env, spec: TaskSpec) -> None:
+    def reset(self, envs, spec: TaskSpec) -> None:
         self.spec = spec
 
-    def read(self, env, names: Sequence[str]) -> dict[str, torch.Tensor]:
-        return {n: self.spec.frames[n](env).to(DTYPE) for n in names}
+    def read(self, envs, names: Sequence[str], rows: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
+        envs = as_batch(envs)
+        return {n: envs.read(self.spec.frames[n], rows).to(DTYPE) for n in names}
 
 
 @dataclasses.dataclass
 class RolloutConfig:
-    """Options of the loop. skill_timeouts: per-skill step budgets (None: no timeout)."""
+    """Options of the loop. skill_timeouts: per-skill step budgets (None: no timeout).
+
+    The ``record_*`` flags apply to the episodes ``run_episodes(..., record=)`` names
+    (default: every episode of the batch).
+    """
 
     exec_horizon: int = 8
     switch_threshold: float = 0.95
@@ -59,6 +70,8 @@ class RolloutConfig:
     max_steps: int | None = None
     record_objects: bool = False  # traces: world poses of the skills' frames at every step
     record_chunks: bool = False  # traces: every predicted chunk (poses, gripper, progress)
+    record_scene: bool = False  # traces: every body's mesh once and its world pose at every step (CPU envs)
+    record_camera: bool = False  # traces: a camera image at every step (an env made with a render backend)
 
     def __post_init__(self) -> None:
         if self.frames not in FRAME_RULES:
@@ -69,19 +82,25 @@ class RolloutConfig:
 
 @dataclasses.dataclass
 class Episode:
-    """One evaluation episode (B=1 view of the batch; see run_episode).
+    """One evaluation episode (one row of a batch; see run_episodes).
 
     Attributes:
         seed: reset seed. success: ManiSkill's own info["success"], at any step.
-        steps: env steps taken. wall_time: seconds.
+        steps: env steps taken. wall_time: seconds from the batch's start to this
+            episode's end (episodes of one batch share the clock).
         skill_timeouts: skill ids whose timeout fired, in order.
         trajectory: (steps + 1, 7) executed world TCP poses.
         gripper: (steps,) executed gripper commands. skill: (steps,) skill id per step.
-        calls: step index of each policy call. diagnostics: each call's Chunk.diagnostics.
+        calls: step index of each policy call. diagnostics: each call's Chunk.diagnostics,
+            this episode's row (leading dim 1).
         objects: with ``record_objects``, frame name -> (steps + 1, 7) world poses of the
             frames the skills use, read through the spec's frame readers; else None.
-        chunks: with ``record_chunks``, each call's Chunk (poses (B, T_p, 7), gripper and
-            progress (B, T_p); its diagnostics stay in ``diagnostics``); else None.
+        chunks: with ``record_chunks``, each call's Chunk (poses (1, T_p, 7), gripper and
+            progress (1, T_p); its diagnostics stay in ``diagnostics``); else None.
+        scene_meshes: with ``record_scene``, body name -> {"vertices" (V, 3), "faces" (F, 3),
+            "color" (4,)} read once after reset (``tasks.scene_meshes``); else None.
+        scene_poses: with ``record_scene``, body name -> (steps + 1, 7) world poses.
+        camera: with ``record_camera``, (steps + 1) images (H, W, 3) uint8.
     """
 
     seed: int
@@ -96,6 +115,9 @@ class Episode:
     diagnostics: list[dict[str, Any]]
     objects: dict[str, torch.Tensor] | None = None
     chunks: list[Chunk] | None = None
+    scene_meshes: dict | None = None
+    scene_poses: dict[str, torch.Tensor] | None = None
+    camera: list | None = None
 
     def summary(self) -> dict[str, Any]:
         return dict(seed=self.seed, success=self.success, steps=self.steps,
@@ -106,87 +128,186 @@ def _frame_names(spec: TaskSpec) -> list[str]:
     return [f for f in spec.frames if any(f in s.frames for s in spec.skills)]
 
 
-def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutConfig | None = None,
-                frame_source: FrameSource | None = None) -> Episode:
-    """Reset ``env`` with ``seed`` and run ``policy`` with a receding horizon.
+def _row(diagnostics: dict[str, Any], j: int, b: int) -> dict[str, Any]:
+    """Row j of a batched call's diagnostics (batch-first tensors of b rows; leading dim kept)."""
+    return {k: v[j:j + 1] if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == b else v
+            for k, v in diagnostics.items()}
 
-    Each call predicts T_p poses, of which the first ``exec_horizon`` are executed through
-    ``pd_ee_pose``. A skill ends when the composed progress at the last executed element
-    passes ``switch_threshold``, or when its timeout fires (recorded in the episode).
+
+class _Record:
+    """One episode's record as it grows; frozen once the episode ends."""
+
+    def __init__(self, spec: TaskSpec, config: RolloutConfig, names: list[str], recorded: bool, env):
+        self.spec, self.names = spec, names
+        self.traj, self.grips, self.skills, self.calls, self.diags, self.timeouts = [], [], [], [], [], []
+        self.objects = {n: [] for n in names} if recorded and config.record_objects else None
+        self.chunks = [] if recorded and config.record_chunks else None
+        self.env = env  # its own single-scene env, or None (a GPU batch: no per-body scene)
+        self.scene = recorded and config.record_scene and env is not None
+        self.cam = recorded and config.record_camera and env is not None
+        self.meshes = self.poses = self.images = None
+        if self.scene:
+            from msgbench.tasks.scene_meshes import scene_meshes
+
+            self.meshes, self.poses = scene_meshes(env), {}
+        if self.cam:
+            self.images = []
+
+    def pose(self, ee: torch.Tensor, objects: dict[str, torch.Tensor] | None) -> None:
+        """After reset and after every step: the EE (7,), and what is recorded."""
+        self.traj.append(ee)
+        if self.objects is not None:
+            for n in self.names:
+                self.objects[n].append(objects[n])
+        if self.scene:
+            from msgbench.tasks.scene_meshes import scene_poses
+
+            for name, pose in scene_poses(self.env).items():
+                self.poses.setdefault(name, []).append(torch.as_tensor(pose, dtype=DTYPE))
+        if self.cam:
+            from msgbench.tasks.scene_meshes import camera_image
+
+            self.images.append(camera_image(self.env))
+
+    def episode(self, seed: int, success: bool, wall: float) -> Episode:
+        return Episode(
+            seed=seed, success=success, steps=len(self.grips), wall_time=wall, skill_timeouts=self.timeouts,
+            trajectory=torch.stack(self.traj),
+            gripper=torch.stack(self.grips) if self.grips else torch.zeros(0),
+            skill=torch.stack(self.skills) if self.skills else torch.zeros(0, dtype=torch.long),
+            calls=self.calls, diagnostics=self.diags,
+            objects=None if self.objects is None else {n: torch.stack(p) for n, p in self.objects.items()},
+            chunks=self.chunks, scene_meshes=self.meshes,
+            scene_poses=None if self.poses is None else {n: torch.stack(p) for n, p in self.poses.items()},
+            camera=self.images,
+        )
+
+
+def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], config: RolloutConfig | None = None,
+                 frame_source: FrameSource | None = None, record: Sequence[int] | None = None) -> list[Episode]:
+    """Reset the B envs with ``seeds`` and run ``policy`` on all of them with a receding horizon.
+
+    Each call predicts T_p poses for every env still running, of which the first
+    ``exec_horizon`` are executed through ``pd_ee_pose``. An env's skill ends when the
+    composed progress at its last executed element passes ``switch_threshold``, or when
+    its timeout fires (recorded in the episode). An env ends on success (with
+    ``stop_on_success``), at the step budget, or at the env's own time limit; from then on
+    it is not stepped and its record is frozen. The batch runs until every env has ended.
+
+    Args:
+        envs: a ``tasks.batch`` batch (``make_envs``), or one plain env (B = 1).
+        seeds: (B,) reset seeds, one per env; the policy is reset with them, so every
+            episode draws its own random numbers and its result does not depend on the batch.
+        record: which episodes (indices into ``seeds``) the ``record_*`` flags apply to;
+            default all.
+
+    Returns:
+        One Episode per seed, in order.
     """
     config = config or RolloutConfig()
     source = frame_source or SimFrameSource()
+    envs = as_batch(envs)
+    seeds = [int(s) for s in seeds]
+    B = len(seeds)
+    if envs.num_envs != B:
+        raise ValueError(f"run_episodes: {B} seeds for a batch of {envs.num_envs} envs")
     max_steps = config.max_steps or spec.max_episode_steps
     t0 = time.perf_counter()
-    env.reset(seed=seed)
-    policy.reset()
-    source.reset(env, spec)
+    envs.reset(seeds)
+    policy.reset(seeds)
+    source.reset(envs, spec)
     names = _frame_names(spec)
-    root = root_pose(env)
-    ee = tcp_pose(env)
-    B = ee.shape[0]
+    everyone = list(range(B))
+    root = envs.read(root_pose).to(DTYPE)
+    ee = envs.read(tcp_pose).to(DTYPE)
+    held = {EE_FRAME: ee.clone(), **{n: p.clone() for n, p in source.read(envs, names, everyone).items()}}
+    recorded = set(everyone if record is None else record)
+    single = isinstance(envs, CpuEnvs)
+    recs = [_Record(spec, config, names, b in recorded, envs.locate(b)[0] if single else None) for b in everyone]
+    for b, objects in _objects(spec, envs, names, recs, everyone).items():
+        recs[b].pose(ee[b].clone(), objects)
     skill = torch.zeros(B, dtype=torch.long)
-    skill_clock = torch.zeros(B, dtype=torch.long)
-    held = {EE_FRAME: ee.clone(), **source.read(env, names)}
+    clock = torch.zeros(B, dtype=torch.long)
     grip = torch.full((B,), GRIPPER_OPEN, dtype=DTYPE)
     success = torch.zeros(B, dtype=torch.bool)
-    traj, grips, skills, calls, diags, timeouts = [ee], [], [], [], [], []
-    objects = {n: [spec.frames[n](env).to(DTYPE)] for n in names} if config.record_objects else None
-    chunks = [] if config.record_chunks else None
-    steps, ended = 0, False
+    active = torch.ones(B, dtype=torch.bool)
+    wall = torch.zeros(B, dtype=torch.float64)
     last = spec.n_skills - 1
-    while steps < max_steps and not (config.stop_on_success and bool(success.all())):
+    t = 0  # envs run in lockstep: every running env has taken t steps
+    while t < max_steps and bool(active.any()):
+        rows = torch.nonzero(active).flatten()
         if config.frames == "every_chunk":
-            held.update(source.read(env, names))
-        chunk = policy.predict(ee, dict(held), grip, skill=skill.clone())
-        calls.append(steps)
-        diags.append(chunk.diagnostics)
-        if chunks is not None:
-            chunks.append(dataclasses.replace(chunk, diagnostics={}))
-        n_exec = min(config.exec_horizon, chunk.poses.shape[1], max_steps - steps)
+            for name, pose in source.read(envs, names, rows.tolist()).items():
+                held[name][rows] = pose
+        chunk = policy.predict(ee[rows], {n: p[rows] for n, p in held.items()}, grip[rows],
+                               skill=skill[rows].clone(), envs=rows)
+        b_call = len(rows)
+        for j, b in enumerate(rows.tolist()):
+            recs[b].calls.append(t)
+            recs[b].diags.append(_row(chunk.diagnostics, j, b_call))
+            if recs[b].chunks is not None:
+                recs[b].chunks.append(Chunk(poses=chunk.poses[j:j + 1], gripper=chunk.gripper[j:j + 1],
+                                            progress=chunk.progress[j:j + 1]))
+        n_exec = min(config.exec_horizon, chunk.poses.shape[1], max_steps - t)
         # one batched conversion per chunk, not per step
-        actions = g.pose_to_ee_action(chunk.poses[:, :n_exec].to(DTYPE), root[:, None],
-                                      gripper=chunk.gripper[:, :n_exec].to(DTYPE)).to(torch.float32)
+        act = g.pose_to_ee_action(chunk.poses[:, :n_exec].to(DTYPE), root[rows][:, None],
+                                  gripper=chunk.gripper[:, :n_exec].to(DTYPE)).to(torch.float32)
+        actions = act.new_zeros(B, *act.shape[1:])
+        actions[rows] = act
+        commanded = torch.zeros(B, n_exec, dtype=DTYPE)
+        commanded[rows] = chunk.gripper[:, :n_exec].to(DTYPE)
         for i in range(n_exec):
-            grip = chunk.gripper[:, i].to(DTYPE)
-            _, _, terminated, truncated, info = env.step(actions[:, i])
-            steps += 1
-            skill_clock += 1
-            ee = tcp_pose(env)
-            traj.append(ee)
-            if objects is not None:
-                for name, poses in objects.items():
-                    poses.append(spec.frames[name](env).to(DTYPE))
-            grips.append(grip)
-            skills.append(skill.clone())
-            success |= torch.as_tensor(info["success"]).reshape(B).bool()
-            ended = bool(torch.as_tensor(truncated).any())  # the env's own time limit
-            if ended or (config.stop_on_success and bool(success.all())):
+            stepping = torch.nonzero(active).flatten()
+            grip[stepping] = commanded[stepping, i]
+            succ, truncated = envs.step(actions[:, i], active)
+            t += 1
+            clock[stepping] += 1
+            ee[stepping] = envs.read(tcp_pose, stepping.tolist()).to(DTYPE)
+            for b, objects in _objects(spec, envs, names, recs, stepping.tolist()).items():
+                recs[b].grips.append(grip[b].clone())
+                recs[b].skills.append(skill[b].clone())
+                recs[b].pose(ee[b].clone(), objects)
+            success |= succ
+            ended = truncated | (success if config.stop_on_success else torch.zeros_like(success))
+            ended &= active
+            wall[ended] = time.perf_counter() - t0
+            active &= ~ended
+            if not bool(active.any()):
                 break
-        if ended:
-            break
         # skill switching on the composed progress at the last executed element
+        live = active[rows]
         p = chunk.progress[:, n_exec - 1]
-        done = p >= config.switch_threshold
+        done = (p >= config.switch_threshold) & live
+        k = skill[rows]
         if config.skill_timeouts is not None:
-            budget = torch.as_tensor([config.skill_timeouts[int(k)] for k in skill])
-            fired = (skill_clock >= budget) & ~done & (skill < last)  # the last skill ends with the episode
-            timeouts.extend(int(k) for k in skill[fired])
+            budget = torch.as_tensor([config.skill_timeouts[int(x)] for x in k])
+            fired = (clock[rows] >= budget) & ~done & (k < last) & live  # the last skill ends with the episode
+            for b in rows[fired].tolist():
+                recs[b].timeouts.append(int(skill[b]))
             done |= fired
-        advance = done & (skill < last)
-        if bool(advance.any()):
-            skill = skill + advance.long()
-            skill_clock[advance] = 0
-            fresh = {EE_FRAME: ee, **source.read(env, names)}
-            for name, pose in fresh.items():
-                held[name] = torch.where(advance[:, None], pose, held[name])
-    wall = time.perf_counter() - t0
-    return Episode(
-        seed=seed, success=bool(success[0]), steps=steps, wall_time=wall, skill_timeouts=timeouts,
-        trajectory=torch.stack(traj, 1)[0],
-        gripper=torch.stack(grips, -1)[0] if grips else torch.zeros(0),
-        skill=torch.stack(skills, -1)[0] if skills else torch.zeros(0, dtype=torch.long),
-        calls=calls, diagnostics=diags,
-        objects=None if objects is None else {n: torch.stack(p, 1)[0] for n, p in objects.items()},
-        chunks=chunks,
-    )
+        advance = rows[done & (k < last)]
+        if len(advance):
+            skill[advance] += 1
+            clock[advance] = 0
+            held[EE_FRAME][advance] = ee[advance]
+            for name, pose in source.read(envs, names, advance.tolist()).items():
+                held[name][advance] = pose
+    wall[active] = time.perf_counter() - t0
+    return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b])) for b in everyone]
+
+
+def _objects(spec: TaskSpec, envs, names: list[str], recs: list[_Record], rows: list[int]) -> dict:
+    """Row -> (frame name -> (7,) world pose, through the spec's readers) for each of
+    ``rows``; None for the rows that do not record objects."""
+    out: dict = {b: None for b in rows}
+    wanted = [b for b in rows if recs[b].objects is not None]
+    if wanted:
+        poses = {n: envs.read(spec.frames[n], wanted).to(DTYPE) for n in names}
+        out.update({b: {n: p[j] for n, p in poses.items()} for j, b in enumerate(wanted)})
+    return out
+
+
+def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutConfig | None = None,
+                frame_source: FrameSource | None = None) -> Episode:
+    """One episode: :func:`run_episodes` with a batch of one env."""
+    return run_episodes(spec, env, policy, [seed], config, frame_source)[0]
