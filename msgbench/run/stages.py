@@ -24,6 +24,14 @@ from msgbench.run.artefacts import (
 from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
 
 
+# Streams evaluate in float64. In float32 a network's output for one row changes by about
+# 1e-7 with the number of rows beside it (oneDNN/MKL pick kernels by batch size), and
+# contact physics grows that to centimetres within 30 steps: an episode's result would
+# depend on its batch. In float64 batched and lone episodes agree bit for bit (tests/
+# test_batched_eval.py). The cost is measured in benchmarks/eval_throughput.py.
+EVAL_DTYPE = torch.float64
+
+
 def _threads(n: int) -> None:
     torch.set_num_threads(max(1, n))
 
@@ -130,7 +138,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
             path = job.path(n_samples(job, demos) if job.epochs else None, node_cache())
             if not path.exists():
                 write_file(blob, path)
-            skill.append(load_stream(path))
+            skill.append(load_stream(path).to(EVAL_DTYPE))
         streams.append(skill)
     policy = build_policy(cell, streams, demos)
     ev = cell.eval
