@@ -34,7 +34,6 @@ class CpuEnvs:
         if not envs:
             raise ValueError("CpuEnvs needs at least one env")
         self.envs = list(envs)
-        self.used = [False] * len(self.envs)  # stepped since it was made
 
     @property
     def num_envs(self) -> int:
@@ -50,9 +49,9 @@ class CpuEnvs:
         seed then gives another episode (measured: 2 of 8 PickCube episodes left a fresh
         env's trajectory within 20 steps). A fresh scene costs about 0.3 s."""
         self._check(len(seeds), "seeds")
-        for b, (env, seed) in enumerate(zip(self.envs, seeds)):
-            env.reset(seed=int(seed), options=dict(reconfigure=True) if self.used[b] else None)
-            self.used[b] = False
+        for env, seed in zip(self.envs, seeds):
+            stepped = bool(torch.as_tensor(env.unwrapped.elapsed_steps).reshape(-1)[0] > 0)
+            env.reset(seed=int(seed), options=dict(reconfigure=True) if stepped else None)
 
     def step(self, actions: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Step the active envs with actions (B, A) float32; active: (B,) bool.
@@ -64,7 +63,6 @@ class CpuEnvs:
         success = torch.zeros(self.num_envs, dtype=torch.bool)
         truncated = torch.zeros(self.num_envs, dtype=torch.bool)
         for b in torch.nonzero(active).flatten().tolist():
-            self.used[b] = True
             _, _, _, trunc, info = self.envs[b].step(actions[b:b + 1])
             success[b] = bool(torch.as_tensor(info["success"]).reshape(-1)[0])
             truncated[b] = bool(torch.as_tensor(trunc).reshape(-1)[0])

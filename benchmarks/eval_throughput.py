@@ -1,0 +1,123 @@
+"""Evaluation throughput: a cell's episodes one by one (B=1) against batched (not a test).
+
+    python benchmarks/eval_throughput.py [--tasks PickCube StackCube] [--episodes 30] \
+        [--batches 10 30] [--train-steps 800] [--json]
+
+One process, one torch thread, one cell at a time, as one Ray worker runs a cell. Streams
+are trained once on 10 demos (or reused from the stream cache). For each task and method
+(object_frame, MSG ensemble, MSG flow + MCMC, particle_2d with K=8 under the ensemble) the
+same validation seeds run serially (one env, B=1) and in batches of B, through the
+production policy builder (``run.stages.build_policy``, float64 streams) and the
+production loop (``tasks.rollout.run_episodes``). Timings include making and resetting
+the envs, as a cell pays them. In the same run the raw env is stepped with a fixed action
+(no policy), for the loop / raw env steps/s ratio. With ``--json`` the last line holds
+every figure, and the ratios ``speedup_<method>_b<B>`` (batched over serial episodes/s)
+and ``loop_over_raw_<method>_b<B>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from types import SimpleNamespace
+
+import torch
+from rollout_overhead import raw_steps
+
+from msgbench.data.demos import get_demos
+from msgbench.data.skills import skill_timeouts
+from msgbench.policy.baselines import baseline_streams, msg_streams
+from msgbench.policy.store import get_stream
+from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import TrainConfig
+from msgbench.run.stages import EVAL_DTYPE, build_policy
+from msgbench.suite.schema import Method
+from msgbench.tasks.env import make_env, make_envs
+from msgbench.tasks.registry import get_task
+from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
+
+METHODS = {
+    "object_frame": dict(baseline="object_frame"),
+    "ensemble": dict(composer="ensemble", weighting="exponential"),
+    "mcmc": dict(composer="mcmc", weighting="exponential"),
+    "particle_2d": dict(composer="ensemble", weighting="particle_2d", particles=8),
+}
+
+
+def streams_for(spec, demos, method: Method, train: TrainConfig):
+    choices = msg_streams(spec) if method.is_msg else [[c] for c in baseline_streams(spec, method.baseline)]
+    return [[get_stream(demos, c, StreamConfig(), train)[0].to(EVAL_DTYPE) for c in skill] for skill in choices]
+
+
+def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
+    """The cell's episodes in batches of ``batch`` (envs made once, reused by later batches)."""
+    t0 = time.perf_counter()
+    envs, episodes = None, []
+    try:
+        for start in range(0, len(seeds), batch):
+            part = seeds[start:start + batch]
+            if envs is None or envs.num_envs != len(part):
+                if envs is not None:
+                    envs.close()
+                envs = make_envs(spec, len(part))
+            episodes += run_episodes(spec, envs, policy, part, cfg)
+    finally:
+        if envs is not None:
+            envs.close()
+    wall = time.perf_counter() - t0
+    steps = sum(ep.steps for ep in episodes)
+    return dict(seconds=wall, episodes_per_s=len(episodes) / wall, steps=steps, steps_per_s=steps / wall,
+                success=sum(ep.success for ep in episodes) / len(episodes))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube"])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--batches", type=int, nargs="+", default=[10, 30])
+    parser.add_argument("--demos", type=int, default=10)
+    parser.add_argument("--train-steps", type=int, default=800, help="per stream (the smoke suite's budget)")
+    parser.add_argument("--json", action="store_true", help="print every figure as JSON on the last line")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    train = TrainConfig(steps=args.train_steps)
+    seeds = [VAL_SEED_START + i for i in range(args.episodes)]
+    figures: dict = {"episodes": args.episodes, "train_steps": args.train_steps, "tasks": {}}
+    for task in args.tasks:
+        spec = get_task(task)
+        demos = get_demos(spec, args.demos, 0)
+        cfg = RolloutConfig(skill_timeouts=skill_timeouts([d.skill for d in demos.demos], spec.n_skills))
+        env = make_env(spec)
+        raw = raw_steps(env, 300, seeds[0])
+        env.close()
+        rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
+        print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
+        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'success':>7}")
+        for name in args.methods:
+            method = Method(**METHODS[name])
+            skills = streams_for(spec, demos, method, train)
+            cell = SimpleNamespace(method=method, seed=0, eval={"exec_horizon": cfg.exec_horizon})
+            policy = build_policy(cell, skills, demos)
+            serial = None
+            for batch in [1, *[b for b in args.batches if b <= args.episodes]]:
+                r = run_cell(spec, policy, seeds, batch, cfg)
+                serial = serial or r
+                r["loop_over_raw"] = r["steps_per_s"] / raw
+                r["speedup"] = r["episodes_per_s"] / serial["episodes_per_s"]
+                rows[f"{name}_b{batch}"] = r
+                print(f"  {name:<13} {batch:>3} {r['episodes_per_s']:>10.2f} {r['steps_per_s']:>8.0f} "
+                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['success']:>7.2f}", flush=True)
+                if batch > 1:
+                    figures.setdefault(f"speedup_{name}_b{batch}", []).append(r["speedup"])
+                    figures.setdefault(f"loop_over_raw_{name}_b{batch}", []).append(r["loop_over_raw"])
+    for key, value in list(figures.items()):  # ratios: the mean over tasks
+        if isinstance(value, list):
+            figures[key] = sum(value) / len(value)
+    if args.json:
+        print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
