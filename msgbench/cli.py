@@ -171,7 +171,7 @@ def _csv(values: list[str] | None) -> list[str] | None:
     return [v for item in values for v in item.split(",") if v]
 
 
-def _overrides(tasks, seeds, episodes) -> dict:
+def _overrides(tasks, seeds, episodes, batch=None) -> dict:
     """The command line's quick-subset options, as suite overrides."""
     overrides: dict = {}
     if tasks:
@@ -184,6 +184,8 @@ def _overrides(tasks, seeds, episodes) -> dict:
             raise typer.Exit(2) from None
     if episodes:
         overrides["eval"] = {"episodes": episodes}
+    if batch:
+        overrides.setdefault("eval", {})["batch"] = batch
     return overrides
 
 
@@ -193,32 +195,43 @@ RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites
 @app.command()
 def validate(
     suite: str = typer.Argument(..., help="suite file (suites/*.yaml) or suite name"),
-    json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes"}'),
+    json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes", '
+                                  '"estimate_s", "not_measured"}'),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
+    batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch)"),
+    workers: int = typer.Option(None, "--workers", min=1, help="workers the estimate assumes (default: one per core)"),
     results: Path = RESULTS_OPTION,
 ) -> None:
-    """Check a suite without running it: print its cell count and the work still to do.
+    """Check a suite without running it: print its cell count, the work still to do and
+    its estimated wall time on this machine.
 
     streams_to_train counts the distinct streams not yet in the cache; episodes counts
-    the episodes of the cells not yet done. Exits 2 with the file, line and field of
-    the first problems if the suite is malformed.
+    the episodes of the cells not yet done. The estimate adds up rates measured by
+    earlier runs on this machine (kept in the cache, refreshed by every run) and names
+    the rates not measured yet. Exits 2 with the file, line and field of the first
+    problems if the suite is malformed.
     """
     import json
 
+    from msgbench.run.rates import describe
     from msgbench.run.status import work_left
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
-    work = work_left(s, results / s.name)
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
+    work = work_left(s, results / s.name, workers=workers)
     if json_out:
-        typer.echo(json.dumps({k: work[k] for k in ("cells", "streams_to_train", "episodes")}))
+        out = {k: work[k] for k in ("cells", "streams_to_train", "episodes")}
+        out.update(estimate_s=work["estimate"]["seconds"], not_measured=work["estimate"]["missing"])
+        typer.echo(json.dumps(out))
         return
     typer.echo(f"suite {s.name}: {work['cells']} cells ({len(s.tasks)} tasks x {len(s.demos)} demo counts x "
                f"{len(s.seeds)} seeds x {len(s.methods)} methods x {len(s.variations)} scenes)")
     typer.echo(f"  streams: {work['streams']} distinct, {work['streams_to_train']} to train "
                f"({work['streams'] - work['streams_to_train']} cached)")
     typer.echo(f"  episodes: {work['episodes']} to run ({work['cells_done']} cells already done)")
+    for line in describe(work["estimate"]):
+        typer.echo(line)
 
 
 @app.command()
@@ -231,6 +244,8 @@ def run(
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
+    batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch; "
+                              "results do not depend on it)"),
     results: Path = RESULTS_OPTION,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the live progress display"),
 ) -> None:
@@ -247,7 +262,7 @@ def run(
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
     console = Console()
     plan = make_plan(s)
     try:

@@ -126,6 +126,19 @@ def test_each_stream_trained_once_and_shared(ci_run):
     assert all(Path(p).is_file() and str(ci_run["cache"]) in p for p in paths)
 
 
+def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp_path):
+    rates = json.loads((ci_run["cache"] / "rates.json").read_text())
+    assert rates["env_steps_per_s"]["PickCube"] > 0 and 0 < rates["steps_per_episode"]["PickCube"] <= 24
+    assert rates["demo_s"]["PickCube"] > 0 and rates["train_step_s"]["net32x64 h16 batch64"] > 0
+    assert set(rates["policy"]) == {"single ode10 net32x64", "ensemble K1 ode10 net32x64", "flow K1 ode10 net32x64",
+                                    "ensemble K4 ode10 net32x64"}
+    assert all(set(t) == {"2"} for t in rates["policy"].values())  # a cell's 2 episodes ran as one batch
+    # a fresh results folder: every cell to run, each rate measured, nothing named missing
+    proc = _run(["validate", "suites/ci.yaml", "--results", str(tmp_path), "--json", "--workers", "1"], ci_run["cache"])
+    out = json.loads(proc.stdout)
+    assert out["not_measured"] == [] and out["estimate_s"] > 0
+
+
 def test_status_reads_the_files(ci_run):
     proc = _run(["status", "suites/ci.yaml", "--results", str(ci_run["results"])], ci_run["cache"])
     assert "4 done, 0 failed, 0 to run" in proc.stdout

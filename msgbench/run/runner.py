@@ -16,6 +16,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from msgbench.run import rates
 from msgbench.run.artefacts import pack_folder, write_file, write_folder
 from msgbench.run.results import (
     DONE,
@@ -152,6 +153,7 @@ class _Driver:
             job = self.plan.demo_jobs[ident]
             write_folder(out, job.path(self.cache))
             self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds)
+            rates.record_demos(job, seconds, self.cache)
             self.demos_ready(ident, out)
         elif kind == "streams":
             blob, info = out
@@ -160,10 +162,12 @@ class _Driver:
             self.stream_ref[ident] = self.ray.put(blob)
             self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
                      skill=job.choice.skill, frame=job.choice.frame, **info)
+            rates.record_stream(job, info, self.cache)
         else:  # the worker's own time; ``waited`` adds the time queued behind other tasks
             m = write_cell(self.suite_dir, ident, out, out.get("seconds", seconds))
             self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
                      success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds)
+            rates.record_cell(ident, out, self.plan.suite.model, self.cache)
         return kind, ident, None
 
 

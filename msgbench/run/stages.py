@@ -6,6 +6,7 @@ same in a Ray worker on another machine as in this process. Nothing here knows R
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import time
 import traceback
@@ -125,7 +126,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     from msgbench.data.skills import skill_timeouts
     from msgbench.policy.checkpoint import load_stream
     from msgbench.tasks.env import make_envs
-    from msgbench.tasks.rollout import RolloutConfig, run_episodes
+    from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
 
     _threads(threads)
     t0 = time.perf_counter()
@@ -150,7 +151,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     size = batch_size(ev.get("batch"), len(seeds), camera=source is not None)
     cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
                         max_steps=ev["max_steps"], record_objects=True, record_chunks=True)
-    rows, traces, envs = [], {}, None
+    rows, traces, envs, timing = [], {}, None, LoopTiming()
     try:
         for start in range(0, len(seeds), size):
             batch = seeds[start:start + size]
@@ -159,7 +160,8 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
                     envs.close()
                 envs = make_envs(spec, len(batch), variation=variation or None, **env_kwargs)
             traced = [i for i in range(len(batch)) if start + i < cell.trace_episodes]
-            episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced)
+            episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced,
+                                    timing=timing)
             for i, ep in enumerate(episodes):
                 rows.append(dict(episode=start + i, seed=ep.seed, success=bool(ep.success), steps=int(ep.steps),
                                  wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
@@ -176,7 +178,8 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     finally:
         if envs is not None:
             envs.close()
-    return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0, batch=size)
+    return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0, batch=size,
+                timing=dataclasses.asdict(timing))
 
 
 # One worker's episodes in flight at once. Memory is not what limits it: a state-only CPU

@@ -24,14 +24,23 @@ def stream_cached(job: StreamJob, cache: Path | None = None) -> bool:
     return job.path(n_samples(job, load_demo_set(demo_path)), cache).is_file()
 
 
-def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None) -> dict[str, Any]:
+def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers: int | None = None) -> dict[str, Any]:
+    """Counts of the work left, and its estimated wall time from the measured rates
+    (``run.rates``) on ``workers`` workers (default: one per core)."""
+    import os
+
+    from msgbench.run import rates
+
     plan = make_plan(suite)
     todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
     streams = {j.id: j for c in todo for s in c.streams for j in s}
+    to_train = [j for j in streams.values() if not stream_cached(j, cache)]
+    demos = {j.demos.key: j.demos for j in to_train}
+    to_record = [j for j in demos.values() if not (j.path(cache) / "manifest.json").is_file()]
+    est = rates.estimate(plan, todo, to_record, to_train, rates.load_rates(cache), workers=workers or os.cpu_count() or 1)
     return dict(cells=len(plan.cells), cells_done=len(plan.cells) - len(todo),
-                streams=len(plan.stream_jobs),
-                streams_to_train=sum(not stream_cached(j, cache) for j in streams.values()),
-                episodes=sum(len(c.eval_seeds) for c in todo))
+                streams=len(plan.stream_jobs), streams_to_train=len(to_train),
+                episodes=sum(len(c.eval_seeds) for c in todo), estimate=est)
 
 
 def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:

@@ -124,6 +124,24 @@ class Episode:
                     wall_time=self.wall_time, skill_timeouts=list(self.skill_timeouts))
 
 
+@dataclasses.dataclass
+class LoopTiming:
+    """Where a batch's time went (seconds), for the cost estimate (``run.rates``).
+
+    env: in ``envs.step`` (env_steps steps of single envs in all); policy: in
+    ``policy.predict``, over ``calls`` calls whose batch sizes sum to ``rows``."""
+
+    env: float = 0.0
+    env_steps: int = 0
+    policy: float = 0.0
+    calls: int = 0
+    rows: int = 0
+
+    def add(self, other: LoopTiming) -> None:
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+
+
 def _frame_names(spec: TaskSpec) -> list[str]:
     return [f for f in spec.frames if any(f in s.frames for s in spec.skills)]
 
@@ -184,7 +202,8 @@ class _Record:
 
 
 def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], config: RolloutConfig | None = None,
-                 frame_source: FrameSource | None = None, record: Sequence[int] | None = None) -> list[Episode]:
+                 frame_source: FrameSource | None = None, record: Sequence[int] | None = None,
+                 timing: LoopTiming | None = None) -> list[Episode]:
     """Reset the B envs with ``seeds`` and run ``policy`` on all of them with a receding horizon.
 
     Each call predicts T_p poses for every env still running, of which the first
@@ -200,6 +219,7 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
             episode draws its own random numbers and its result does not depend on the batch.
         record: which episodes (indices into ``seeds``) the ``record_*`` flags apply to;
             default all.
+        timing: if given, the env and policy seconds of this batch are added to it.
 
     Returns:
         One Episode per seed, in order.
@@ -233,14 +253,19 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     active = torch.ones(B, dtype=torch.bool)
     wall = torch.zeros(B, dtype=torch.float64)
     last = spec.n_skills - 1
+    clocks = LoopTiming()
     t = 0  # envs run in lockstep: every running env has taken t steps
     while t < max_steps and bool(active.any()):
         rows = torch.nonzero(active).flatten()
         if config.frames == "every_chunk":
             for name, pose in source.read(envs, names, rows.tolist()).items():
                 held[name][rows] = pose
+        tp = time.perf_counter()
         chunk = policy.predict(ee[rows], {n: p[rows] for n, p in held.items()}, grip[rows],
                                skill=skill[rows].clone(), envs=rows)
+        clocks.policy += time.perf_counter() - tp
+        clocks.calls += 1
+        clocks.rows += len(rows)
         b_call = len(rows)
         for j, b in enumerate(rows.tolist()):
             recs[b].calls.append(t)
@@ -259,7 +284,10 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
         for i in range(n_exec):
             stepping = torch.nonzero(active).flatten()
             grip[stepping] = commanded[stepping, i]
+            te = time.perf_counter()
             succ, truncated = envs.step(actions[:, i], active)
+            clocks.env += time.perf_counter() - te
+            clocks.env_steps += len(stepping)
             t += 1
             clock[stepping] += 1
             ee[stepping] = envs.read(tcp_pose, stepping.tolist()).to(DTYPE)
@@ -293,6 +321,8 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
             for name, pose in source.read(envs, names, advance.tolist()).items():
                 held[name][advance] = pose
     wall[active] = time.perf_counter() - t0
+    if timing is not None:
+        timing.add(clocks)
     return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b])) for b in everyone]
 
 

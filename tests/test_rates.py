@@ -1,0 +1,75 @@
+"""The cost estimate: measured rates in, seconds and the missing rates out (no simulator)."""
+
+import json
+
+import pytest
+
+from msgbench.run import rates
+from msgbench.run.status import work_left
+from msgbench.suite.loader import load_suite
+
+SMOKE = "suites/smoke.yaml"
+
+
+def _write(cache, data):
+    cache.mkdir(parents=True, exist_ok=True)
+    (cache / "rates.json").write_text(json.dumps(data))
+
+
+def test_estimate_adds_up_the_measured_rates(tmp_path):
+    suite = load_suite(SMOKE)  # 2 tasks, 5 demos, 1 seed, 4 methods, 10 episodes, 800 steps
+    model = suite.model
+    classes = {rates.policy_class(m, model) for m in suite.methods}
+    assert classes == {"single ode10 net32x64", "ensemble K1 ode10 net32x64", "ensemble K8 ode10 net32x64"}
+    measured = dict(
+        env_steps_per_s={"PickCube": 200.0, "StackCube": 100.0},
+        steps_per_episode={"PickCube": 80.0, "StackCube": 120.0},
+        demo_s={"PickCube": 2.0, "StackCube": 3.0},
+        train_step_s={"net32x64 h16 batch128": 0.01},
+        policy={c: {"10": 0.5} for c in classes},
+    )
+    cache = tmp_path / "cache"
+    _write(cache, measured)
+    work = work_left(suite, tmp_path / "results", cache=cache, workers=2)
+    est = work["estimate"]
+    assert est["missing"] == []
+    assert est["stages"]["demos"] == pytest.approx((5 * 2.0 + 5 * 3.0) / 2)
+    assert est["stages"]["training"] == pytest.approx(work["streams_to_train"] * 800 * 0.01 / 2)
+    # per cell: 10 episodes x steps / env rate, plus one batch of 10 x ceil(steps / 8) calls of 0.5 s
+    per_task = {"PickCube": 10 * 80 / 200 + 10 * 0.5, "StackCube": 10 * 120 / 100 + 15 * 0.5}
+    assert est["stages"]["evaluation"] == pytest.approx(4 * sum(per_task.values()) / 2)
+    assert est["seconds"] == pytest.approx(sum(est["stages"].values()))
+    # serial episodes: ten calls of one row each, from the per-row cost at the nearest batch
+    serial = work_left(suite.model_copy(update={"eval": suite.eval.model_copy(update={"batch": 1})}),
+                       tmp_path / "results", cache=cache, workers=2)["estimate"]
+    per_task_serial = {"PickCube": 10 * 80 / 200 + 10 * 10 * 0.05, "StackCube": 10 * 120 / 100 + 10 * 15 * 0.05}
+    assert serial["stages"]["evaluation"] == pytest.approx(4 * sum(per_task_serial.values()) / 2)
+
+
+def test_rates_not_measured_are_named_not_guessed(tmp_path):
+    suite = load_suite(SMOKE)
+    cache = tmp_path / "cache"
+    _write(cache, dict(env_steps_per_s={"PickCube": 200.0}))
+    est = work_left(suite, tmp_path / "results", cache=cache, workers=2)["estimate"]
+    assert "env steps/s for StackCube" in est["missing"]
+    assert "env steps/s for PickCube" not in est["missing"]
+    assert "policy seconds per call for 'ensemble K8 ode10 net32x64'" in est["missing"]
+    assert "training seconds per step for net32x64 h16 batch128" in est["missing"]
+    assert est["stages"]["evaluation"] == 0.0  # no cell has all its rates
+    lines = rates.describe(est)
+    assert any("not measured yet" in line for line in lines)
+
+
+def test_a_damaged_rates_file_counts_as_empty_and_is_rewritten(tmp_path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "rates.json").write_text("{not json")
+    assert rates.load_rates(cache) == {}
+    suite = load_suite(SMOKE)
+
+    class Job:  # what record_demos reads of a DemoJob
+        task, n = suite.tasks[0], 5
+
+    rates.record_demos(Job, 10.0, cache)
+    rates.record_demos(Job, 20.0, cache)
+    assert rates.load_rates(cache)["demo_s"]["PickCube"] == pytest.approx(0.5 * 4.0 + 0.5 * 2.0)
