@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from types import SimpleNamespace
 
@@ -94,7 +95,7 @@ def main() -> None:
         env.close()
         rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
         print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
-        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'success':>7}")
+        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'success':>7} {'peak MB':>7}")
         for name in args.methods:
             method = Method(**METHODS[name])
             skills = streams_for(spec, demos, method, train)
@@ -106,9 +107,11 @@ def main() -> None:
                 serial = serial or r
                 r["loop_over_raw"] = r["steps_per_s"] / raw
                 r["speedup"] = r["episodes_per_s"] / serial["episodes_per_s"]
+                r["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 rows[f"{name}_b{batch}"] = r
                 print(f"  {name:<13} {batch:>3} {r['episodes_per_s']:>10.2f} {r['steps_per_s']:>8.0f} "
-                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['success']:>7.2f}", flush=True)
+                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['success']:>7.2f} "
+                      f"{r['peak_rss_mb']:>7.0f}", flush=True)
                 if batch > 1:
                     figures.setdefault(f"speedup_{name}_b{batch}", []).append(r["speedup"])
                     figures.setdefault(f"loop_over_raw_{name}_b{batch}", []).append(r["loop_over_raw"])
