@@ -103,11 +103,7 @@ class MSGPolicy:
                          start_poses=self.start_poses, exec_horizon=self.exec_horizon, impl=self.impl, **cfg)
 
     def reset(self, seeds=None) -> None:
-        if seeds is None:
-            self.generator = torch.Generator()
-            self.generator.manual_seed(self.seed)
-        else:
-            self.generator = rng.EpisodeGenerators.seeded(self.seed, seeds)
+        self.generator = rng.for_episodes(self.seed, seeds)
         self.episodes = None if seeds is None else len(seeds)
         self.virtual = self.virtual_ready = None
         for single in self._single:

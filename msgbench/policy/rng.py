@@ -50,6 +50,16 @@ class EpisodeGenerators:
 Generator = torch.Generator | EpisodeGenerators | None  # what every draw accepts
 
 
+def for_episodes(seed: int, episodes: Sequence[int] | None) -> Generator:
+    """A policy's random source after ``reset(episodes)``: one generator per episode, or
+    without episodes one generator seeded ``seed`` for the whole batch."""
+    if episodes is None:
+        gen = torch.Generator()
+        gen.manual_seed(seed)
+        return gen
+    return EpisodeGenerators.seeded(seed, episodes)
+
+
 def rows(source, idx):
     """``source`` restricted to rows ``idx``: a plain generator (or None) is shared by every row."""
     return source.rows(idx) if isinstance(source, EpisodeGenerators) else source

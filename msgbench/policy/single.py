@@ -42,11 +42,7 @@ class SingleStreamPolicy:
         self.reset()
 
     def reset(self, seeds=None) -> None:
-        if seeds is None:
-            self.generator = torch.Generator()
-            self.generator.manual_seed(self.seed)
-        else:
-            self.generator = rng.EpisodeGenerators.seeded(self.seed, seeds)
+        self.generator = rng.for_episodes(self.seed, seeds)
 
     def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
         B, T = ee_pose.shape[0], self.streams[0].cfg.horizon
