@@ -182,10 +182,9 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
                 timing=dataclasses.asdict(timing))
 
 
-# One worker's episodes in flight at once. Memory is not what limits it: a state-only CPU
-# env adds about 1 MB, a camera env (keypoint frames) about 12 MB, and an episode's
-# diagnostics a few MB (measured, README "Batched evaluation"); 64 episodes stay well
-# under 2 GB. Past 32 the stream networks no longer get cheaper per sample on a CPU core.
+# One worker's episodes in flight at once. Envs cost little memory (measured: a state-only
+# CPU env adds about 1 MB, a camera env about 10 MB after a render; README, DESIGN notes);
+# the cap bounds a call's rows (B x K) and the diagnostics a batch holds until it ends.
 MAX_BATCH = 64
 MAX_BATCH_CAMERA = 16
 
