@@ -24,12 +24,12 @@ def doctor() -> None:
 
     Prints a pass/fail table with the fix for each failure, and exits 1 if any check fails.
     """
-    from rich.console import Console
     from rich.table import Table
 
     from msgbench.doctor import run_checks
+    from msgbench.term import make_console
 
-    console = Console()
+    console = make_console()
     with console.status("running checks (about 15 s)..."):
         results = run_checks()
     table = Table(title="msgbench doctor", show_lines=True)
@@ -52,21 +52,40 @@ list_app = typer.Typer(help="List what msgbench knows about.", no_args_is_help=T
 app.add_typer(list_app, name="list")
 
 
+JSON_LIST = typer.Option(False, "--json", help="print JSON (one document) instead of a table")
+
+
+def _print_json(value) -> None:
+    import json
+
+    typer.echo(json.dumps(value, indent=2))
+
+
 @list_app.command("tasks")
-def list_tasks() -> None:
-    """The registered tasks: env id, step budget, objects and each skill's stream frames."""
-    from rich.console import Console
+def list_tasks(json_out: bool = JSON_LIST) -> None:
+    """The registered tasks: env id, step budget, objects and each skill's stream frames.
+
+    With --json: a list of {task, env_id, max_steps, objects, skills: [{name, frames}]}.
+    """
     from rich.table import Table
 
     from msgbench.tasks.registry import all_tasks
+    from msgbench.term import make_console
 
+    specs = list(all_tasks().values())
+    if json_out:
+        _print_json([dict(task=spec.name, env_id=spec.env_id, max_steps=int(spec.max_episode_steps),
+                          objects=list(spec.objects),
+                          skills=[dict(name=s.name, frames=list(s.frames)) for s in spec.skills])
+                     for spec in specs])
+        return
     table = Table(title="msgbench tasks")
     for col in ("task", "env id", "max steps", "objects", "skills (stream frames, source first)"):
         table.add_column(col, overflow="fold")
-    for spec in all_tasks().values():
+    for spec in specs:
         skills = "; ".join(f"{s.name}: {', '.join(s.frames)}" for s in spec.skills)
         table.add_row(spec.name, spec.env_id, str(spec.max_episode_steps), ", ".join(spec.objects), skills)
-    Console().print(table)
+    make_console().print(table)
 
 
 @app.command()
@@ -232,7 +251,7 @@ def run(
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
     results: Path = RESULTS_OPTION,
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="show the live progress display"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress: a live display in a terminal, plain lines otherwise"),
 ) -> None:
     """Run a suite: record demos, train each stream once, evaluate every method, on Ray.
 
@@ -241,14 +260,13 @@ def run(
     retried, then recorded with their traceback, and the suite goes on. Results go to
     results/<suite>/; then `msgbench report <suite>` writes the tables and plots.
     """
-    from rich.console import Console
-
     from msgbench.run.runner import run_plan
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
+    from msgbench.term import make_console
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
-    console = Console()
+    console = make_console()
     plan = make_plan(s)
     try:
         summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
@@ -278,13 +296,12 @@ def status(
     Give the same --tasks/--seeds/--episodes as to `msgbench run`: episodes are part of
     a cell's key, so a 20-episode run is not progress on a 30-episode suite.
     """
-    from rich.console import Console
-
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
+    from msgbench.term import make_console
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
-    print_status(make_plan(s), results / s.name, Console())
+    print_status(make_plan(s), results / s.name, make_console())
 
 
 @app.command()
@@ -312,50 +329,72 @@ def report(
 
 
 @list_app.command("methods")
-def list_methods() -> None:
-    """Baselines, composers and weightings, and the method options of suites."""
-    from rich.console import Console
+def list_methods(json_out: bool = JSON_LIST) -> None:
+    """Baselines, composers and weightings, and the method options of suites.
+
+    With --json: {baselines, composers, weightings: [names], options: {name: default}}.
+    """
     from rich.table import Table
 
     from msgbench.compose.composers import COMPOSERS
     from msgbench.compose.weights import WEIGHTINGS
     from msgbench.policy.baselines import BASELINES
     from msgbench.suite.schema import Method
+    from msgbench.term import make_console
 
+    options = {k: f.default for k, f in Method.model_fields.items()
+               if k not in ("name", "baseline", "composer", "weighting")}
+    if json_out:
+        _print_json(dict(baselines=list(BASELINES), composers=list(COMPOSERS), weightings=list(WEIGHTINGS),
+                         options=options))
+        return
     table = Table(title="msgbench methods")
     table.add_column("kind")
     table.add_column("values", overflow="fold")
     table.add_row("baseline", ", ".join(BASELINES))
     table.add_row("composer", ", ".join(COMPOSERS))
     table.add_row("weighting", ", ".join(WEIGHTINGS))
-    opts = [f"{k} (default {f.default})" for k, f in Method.model_fields.items()
-            if k not in ("name", "baseline", "composer", "weighting")]
-    table.add_row("options", "; ".join(opts))
+    table.add_row("options", "; ".join(f"{k} (default {v})" for k, v in options.items()))
     table.add_row("shorthand", "object_frame, msg:flow:exponential, or grid: {composer: [...], weighting: [...]}")
-    Console().print(table)
+    make_console().print(table)
 
 
 @list_app.command("suites")
-def list_suites() -> None:
-    """The suites in suites/, with their cell counts."""
-    from rich.console import Console
+def list_suites(json_out: bool = JSON_LIST) -> None:
+    """The suites in suites/, with their cell counts.
+
+    With --json: a list of {file, name, cells, episodes, description, error}; an invalid
+    suite has name, cells and episodes null and its error.
+    """
+    from rich.markup import escape
     from rich.table import Table
 
     from msgbench.suite.loader import SuiteError, load_suite
     from msgbench.suite.plan import make_plan
     from msgbench.suite.resolve import suite_files
+    from msgbench.term import make_console
 
-    table = Table(title="msgbench suites")
-    for col in ("file", "name", "cells", "episodes", "description"):
-        table.add_column(col, overflow="fold")
+    rows = []
     for path in suite_files():
         try:
             s = load_suite(path)
             plan = make_plan(s)
-            table.add_row(str(path), s.name, str(len(plan.cells)), str(plan.episodes), s.description)
+            rows.append(dict(file=str(path), name=s.name, cells=len(plan.cells), episodes=int(plan.episodes),
+                             description=s.description, error=None))
         except SuiteError as e:
-            table.add_row(str(path), "?", "-", "-", f"[red]invalid[/red]: {e}")
-    Console().print(table)
+            rows.append(dict(file=str(path), name=None, cells=None, episodes=None, description="", error=str(e)))
+    if json_out:
+        _print_json(rows)
+        return
+    table = Table(title="msgbench suites")
+    for col in ("file", "name", "cells", "episodes", "description"):
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        if r["error"] is None:
+            table.add_row(r["file"], r["name"], str(r["cells"]), str(r["episodes"]), escape(r["description"]))
+        else:
+            table.add_row(r["file"], "?", "-", "-", f"[red]invalid[/red]: {escape(r['error'])}")
+    make_console().print(table)
 
 
 @app.command()

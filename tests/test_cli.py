@@ -20,3 +20,58 @@ def test_import_is_cheap():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == ""
+
+
+def _cli(*args):
+    proc = subprocess.run([sys.executable, "-m", "msgbench", *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_tables_do_not_wrap_through_a_pipe():
+    # stdout is a pipe here: a row stays on one line, so grep finds the whole row
+    rows = [line for line in _cli("list", "tasks").splitlines() if "PegInsertionSide" in line]
+    assert len(rows) == 1
+    assert "PegInsertionSide-v1" in rows[0] and "insert: peg, hole" in rows[0]
+    assert all("\x1b[" not in line for line in rows)  # no colour codes in a file
+
+
+def test_list_commands_print_json():
+    import json
+
+    tasks = {t["task"]: t for t in json.loads(_cli("list", "tasks", "--json"))}
+    peg = tasks["PegInsertionSide"]
+    assert peg["env_id"] == "PegInsertionSide-v1" and peg["objects"] == ["peg", "box"]
+    assert peg["skills"] == [{"name": "grasp", "frames": ["EE", "peg"]}, {"name": "insert", "frames": ["peg", "hole"]}]
+    methods = json.loads(_cli("list", "methods", "--json"))
+    assert "object_frame" in methods["baselines"] and "mcmc" in methods["composers"]
+    assert "exponential" in methods["weightings"] and methods["options"]["mcmc_steps"] == 3
+    suites = {s["name"]: s for s in json.loads(_cli("list", "suites", "--json"))}
+    assert suites["ci"]["file"] == "suites/ci.yaml" and suites["ci"]["cells"] == 4 and suites["ci"]["error"] is None
+
+
+def test_plain_progress_lines():
+    from msgbench.run.progress import PlainProgress
+
+    now = [0.0]
+    lines = []
+    p = PlainProgress(lines.append, dict(demos=1, streams=2, cells=4), done_cells=1, every=60.0,
+                      clock=lambda: now[0])
+    with p.bar:
+        assert lines[-1] == "[     0 s] started: demos 0/1, streams 0/2, cells 1/4, 0 failed; ETA ?"
+        now[0] = 30.0
+        p.advance("demos")  # 1 of this run's 6 jobs in 30 s: 150 s left
+        assert lines[-1] == "[    30 s] demos 1/1: demos 1/1, streams 0/2, cells 1/4, 0 failed; ETA 2m 30s"
+        p.describe({"streams": 2})
+        now[0] = 89.0
+        p.describe({"streams": 2})
+        assert len(lines) == 2  # at most a minute between lines, not more often
+        now[0] = 90.0
+        p.describe({"streams": 2})
+        assert lines[-1].startswith("[    90 s] running: demos 1/1, streams 0/2 (2 running), cells 1/4")
+        p.advance("streams")
+        p.fail("streams")
+        assert "streams 2/2 (1 failed)" in lines[-1] and "1 failed; ETA" in lines[-1]
+        for _ in range(3):
+            p.advance("cells")
+    assert lines[-1] == "[    90 s] finished: demos 1/1, streams 2/2 (1 failed), cells 4/4, 1 failed"

@@ -64,7 +64,7 @@ def ci_run(tmp_path_factory, demo_cache):
         _kill_group(first)
     before = read_events(suite_dir)
     mtimes = {p: p.stat().st_mtime_ns for p in (suite_dir / "cells").rglob("*") if p.is_file()}
-    second = _run(["run", "suites/ci.yaml", "--results", str(results), "--no-progress"], demo_cache)
+    second = _run(["run", "suites/ci.yaml", "--results", str(results)], demo_cache)  # stdout: a pipe
     return dict(results=results, dir=suite_dir, cache=demo_cache, before=before, mtimes=mtimes,
                 after=read_events(suite_dir), output=second.stdout)
 
@@ -87,6 +87,14 @@ def test_resume_after_kill_redoes_nothing_that_finished(ci_run):
         assert path.stat().st_mtime_ns == mtime, path
     # and the second run finished the rest
     assert len(_finished(before, "cell_done") | _finished(second, "cell_done")) == 4
+
+
+def test_a_piped_run_prints_plain_progress_lines(ci_run):
+    lines = [line for line in ci_run["output"].splitlines() if line.startswith("[") and " s] " in line]
+    assert lines[0].split("] ", 1)[1].startswith("started: demos 0/1, streams 0/")
+    assert any("] cells " in line for line in lines)  # one at every finished cell
+    assert "finished: demos 1/1" in lines[-1] and "cells 4/4" in lines[-1]
+    assert "\x1b[" not in ci_run["output"]
 
 
 def test_results_layout_and_episodes(ci_run):

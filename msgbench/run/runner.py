@@ -230,8 +230,14 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     skipped = len(plan.cells) - len(todo)
     streams = {j.id: j for c in todo for s in c.streams for j in s}
     demo_keys = {c.demos.key for c in todo}
-    bar = _Progress(console, dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells)),
-                    skipped, progress)
+    totals = dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells))
+    if progress and not console.is_terminal:  # a log or a pipe: plain lines, no live display
+        from msgbench.run.progress import PlainProgress
+
+        bar = PlainProgress(lambda line: console.print(line, markup=False, highlight=False, soft_wrap=True),
+                            totals, skipped)
+    else:
+        bar = _Progress(console, totals, skipped, progress)
     log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads,
         address=address)
     _init_ray(workers, address)
