@@ -8,9 +8,9 @@ at every policy call under ``frames: every_chunk``, and twice per two-skill epis
 the default ``skill_start`` rule. Reads are on fresh resets (seeds 1000...), references
 from the task's first demo (seed 0); accuracy is over the accepted estimates.
 
-``dino`` uses real weights when a local file is found (see msgbench.perception.dino);
-otherwise it runs with RANDOM weights, for latency only, and says so: timm's ViT if timm
-is installed, else a torch ViT of the same size (ViT-S/14).
+``dino`` uses real weights when local ones are found (see msgbench.perception.dino);
+otherwise it runs msgbench's torch DINOv2 ViT-S/14 with RANDOM weights, for latency only,
+and says so.
 
 The composer column times a real ``MSGPolicy.predict`` (two untrained streams of the
 default UNet; weights do not change the cost), and a control cycle is one chunk plus
@@ -31,20 +31,14 @@ import torch
 
 
 def dino_backbone():
-    """(backbone, note): real weights if found, else random ones, saying so."""
-    from msgbench.perception.dino import DinoBackbone, MissingWeightsError, load_dino
-    from msgbench.perception.vit import StandInViT
+    """(backbone, note): real weights if found, else a random ViT-S/14, saying so."""
+    from msgbench.perception.dino import MissingWeightsError, load_dino
 
     try:
-        return load_dino(), "real weights"
-    except (MissingWeightsError, ImportError) as err:
-        reason = type(err).__name__
-    try:
-        return load_dino(allow_random=True), f"RANDOM weights (timm ViT; {reason})"
-    except ImportError:
-        vit = StandInViT(patch=14, dim=384, depth=12, heads=6, grid=16)
-        return DinoBackbone(vit, input_size=224, random_weights=True), \
-            f"RANDOM weights (torch ViT-S/14 stand-in: {reason}, timm not installed)"
+        bb = load_dino()
+        return bb, f"real weights ({bb.source})"
+    except MissingWeightsError:
+        return load_dino(allow_random=True), "RANDOM weights (torch DINOv2 ViT-S/14; no local weights)"
 
 
 def time_reads(spec, demo, backbone, reads: int) -> dict:

@@ -1,4 +1,7 @@
-"""Perception parts with known answers and no simulator: fits, errors, descriptors, DINO plumbing."""
+"""Perception parts with known answers and no simulator: fits, errors, descriptors, DINOv2."""
+
+import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,11 +15,11 @@ from msgbench.perception.dino import (
     load_dino,
     resolve_weights,
 )
+from msgbench.perception.dinov2 import Dinov2, Dinov2Config, load_dinov2, random_dinov2
 from msgbench.perception.fit import kabsch, kabsch_batch, ransac_rigid
 from msgbench.perception.match import match, vote
 from msgbench.perception.metrics import frame_error
 from msgbench.perception.textures import object_texture
-from msgbench.perception.vit import StandInViT
 from msgbench.tasks.variation import Variation
 
 
@@ -97,23 +100,124 @@ def test_make_backbone_rejects_unknown_names():
         make_backbone("resnet")
 
 
-# ---------------------------------------------------------------- DINO plumbing
-# These tests use StandInViT: a tiny, RANDOMLY INITIALISED ViT (no DINO weights exist on
-# this machine). They check shapes, upsampling and normalisation, not feature quality.
-class _Recorder(StandInViT):
-    def forward_features(self, x):
-        self.seen = x.clone()
-        return super().forward_features(x)
+# ---------------------------------------------------------------- DINOv2
+# tests/data/dinov2/ holds two tiny randomly initialised models saved by transformers'
+# save_pretrained (the format of facebook/dinov2-*), with transformers' own outputs on fixed
+# inputs: scripts/make_dinov2_fixture.py wrote them. Everything else writes its tiny random
+# models locally, in the same format, with Dinov2.save_folder.
+FIXTURES = Path(__file__).parent / "data" / "dinov2"
+TINY = Dinov2Config(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, patch_size=8, image_size=32)
 
 
-def test_dino_patch_features_are_upsampled_to_pixels_and_normalised():
-    vit = StandInViT(patch=8, dim=16, depth=1, heads=2, grid=4)
-    bb = DinoBackbone(vit, input_size=32, random_weights=True)
-    assert bb.name == "dino (random weights)"
+def _fixed_input(h, w):  # as in scripts/make_dinov2_fixture.py
+    return torch.sin(torch.arange(3 * h * w, dtype=torch.float32) * 0.37).reshape(1, 3, h, w) * 2.0
+
+
+@pytest.mark.parametrize("name", ["plain", "registers"])
+def test_dinov2_matches_transformers_outputs(name):
+    from safetensors.torch import load_file
+
+    model = load_dinov2(FIXTURES / name)
+    assert model.num_prefix_tokens == (1 if name == "plain" else 3)
+    expected = load_file(str(FIXTURES / name / "expected.safetensors"))
+    assert len(expected) == 4
+    for key, want in expected.items():
+        h, w = map(int, key.removeprefix("output_").split("x"))
+        with torch.no_grad():
+            got = model.forward_features(_fixed_input(h, w))
+        assert got.shape == want.shape == (1, model.num_prefix_tokens + (h // 8) * (w // 8), 16)
+        assert torch.allclose(got, want, atol=1e-5), (key, float((got - want).abs().max()))
+
+
+def _to_timm(tensors):
+    """transformers' DINOv2 names -> timm's (qkv fused), as timm's checkpoints have them."""
+    out = {"cls_token": tensors["embeddings.cls_token"], "pos_embed": tensors["embeddings.position_embeddings"],
+           "patch_embed.proj.weight": tensors["embeddings.patch_embeddings.projection.weight"],
+           "patch_embed.proj.bias": tensors["embeddings.patch_embeddings.projection.bias"],
+           "norm.weight": tensors["layernorm.weight"], "norm.bias": tensors["layernorm.bias"]}
+    depth = 1 + max(int(k.split(".")[2]) for k in tensors if k.startswith("encoder.layer."))
+    for i in range(depth):
+        e, b = f"encoder.layer.{i}.", f"blocks.{i}."
+        for kind in ("weight", "bias"):
+            out[b + "attn.qkv." + kind] = torch.cat([tensors[f"{e}attention.attention.{p}.{kind}"]
+                                                     for p in ("query", "key", "value")])
+            out[b + "attn.proj." + kind] = tensors[f"{e}attention.output.dense.{kind}"]
+            for n in ("norm1", "norm2", "mlp.fc1", "mlp.fc2"):
+                out[b + f"{n}.{kind}"] = tensors[f"{e}{n}.{kind}"]
+        out[b + "ls1.gamma"] = tensors[e + "layer_scale1.lambda1"]
+        out[b + "ls2.gamma"] = tensors[e + "layer_scale2.lambda1"]
+    return out
+
+
+def test_dinov2_loads_timm_checkpoints(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    path = tmp_path / "model.safetensors"  # a timm repo's file, alone: no config.json
+    save_file(_to_timm(load_file(str(FIXTURES / "plain" / "model.safetensors"))), str(path))
+    model = load_dinov2(path)
+    cfg = model.config
+    assert (cfg.hidden_size, cfg.num_hidden_layers, cfg.patch_size, cfg.image_size, cfg.mlp_ratio) == (16, 2, 8, 32, 4)
+    assert cfg.antialias  # timm resamples the position embedding with antialiasing
+    want = load_file(str(FIXTURES / "plain" / "expected.safetensors"))["output_32x32"]  # native size: no resampling
+    with torch.no_grad():
+        got = model.forward_features(_fixed_input(32, 32))
+    # heads are width / 64 for every real DINOv2; this tiny one has 2 heads of 8, so timm's
+    # inferred single head differs: compare through the config with the right head count
+    fixed = Dinov2(dataclasses.replace(cfg, num_attention_heads=2))
+    fixed.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(fixed.forward_features(_fixed_input(32, 32)), want, atol=1e-5)
+    assert got.shape == want.shape
+
+
+def test_dinov2_rejects_files_that_do_not_fit(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    folder = random_dinov2(TINY).save_folder(tmp_path / "m")
+    tensors = load_file(str(folder / "model.safetensors"))
+    tensors["layernorm.weight"] = torch.ones(8)
+    save_file(tensors, str(folder / "model.safetensors"))
+    with pytest.raises(ValueError, match=r"tensor layernorm.weight has shape \(8,\), the config says \(16,\)"):
+        load_dinov2(folder)
+    (folder / "config.json").unlink()
+    with pytest.raises(FileNotFoundError, match="config.json does not exist"):
+        load_dinov2(folder)
+
+
+@pytest.fixture
+def tiny_folder(tmp_path):
+    """A tiny randomly initialised DINOv2 written locally in facebook/dinov2-small's format."""
+    return random_dinov2(TINY, seed=1).save_folder(tmp_path / "dinov2-tiny")
+
+
+def test_dino_backbone_end_to_end_on_a_local_model_folder(tiny_folder, monkeypatch):
+    assert sorted(p.name for p in tiny_folder.iterdir()) == ["config.json", "model.safetensors"]
+    bb = make_backbone("dino", weights=str(tiny_folder), input_size=32)
+    assert bb.name == "dino" and bb.source == str(tiny_folder) and isinstance(bb.model, Dinov2)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
+    fmap = bb.feature_map(rgb)
+    assert tuple(fmap.shape) == (16, 4, 4)
+    dense = bb.describe(rgb, rng.uniform(0, 47, (50, 2)))
+    assert dense.shape == (50, 16) and dense.dtype == np.float32
+    assert np.allclose(np.linalg.norm(dense, axis=1), 1, atol=1e-5)
+    assert bb.describe_reference(rgb, rng.uniform(0, 47, (7, 2))).shape == (1, 7, 16)
+    # the matching path: a shifted copy of the image matches its own pixels back
+    uv = np.stack(np.meshgrid(np.arange(8, 40, 8) + 3.5, np.arange(8, 40, 8) + 3.5), -1).reshape(-1, 2)
+    ref = bb.describe_reference(rgb, uv)
+    m = match(ref, bb.describe(rgb, uv), 0, min_score=0.0)
+    assert len(m) == len(uv) and (m.ref == m.query).all()
+    # the same model through the environment variable
+    monkeypatch.setenv("MSGBENCH_DINO_WEIGHTS", str(tiny_folder))
+    again = load_dino(input_size=32)
+    assert np.array_equal(again.describe(rgb, uv), bb.describe(rgb, uv))
+
+
+def test_dino_patch_features_are_upsampled_to_pixels():
+    bb = DinoBackbone(random_dinov2(TINY), input_size=32)
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (32, 32, 3)).astype(np.uint8)
     fmap = bb.feature_map(rgb)
-    assert tuple(fmap.shape) == (16, 4, 4)
     # patch (row 1, col 2) spans x in [16, 24), y in [8, 16); its centre (20, 12) is
     # uv = (19.5, 11.5), since pixel uv's centre lies at uv + 0.5
     at_centre = bb.describe(rgb, np.array([[19.5, 11.5]]))[0]
@@ -123,40 +227,58 @@ def test_dino_patch_features_are_upsampled_to_pixels_and_normalised():
     mid = bb.describe(rgb, np.array([[15.5, 11.5]]))[0]
     both = torch.nn.functional.normalize(fmap[:, 1, 1] + fmap[:, 1, 2], dim=0).numpy()
     assert np.allclose(mid, both, atol=1e-5)
-    dense = bb.describe(rgb, rng.uniform(0, 31, (50, 2)))
-    assert dense.shape == (50, 16) and np.allclose(np.linalg.norm(dense, axis=1), 1, atol=1e-5)
-    assert bb.describe_reference(rgb, rng.uniform(0, 31, (7, 2))).shape == (1, 7, 16)
 
 
 def test_dino_input_is_resized_and_imagenet_normalised():
-    vit = _Recorder(patch=8, dim=16, depth=1, heads=2, grid=4)
-    bb = DinoBackbone(vit, input_size=32, random_weights=True)
+    model = random_dinov2(TINY)
+    seen = []
+    model.embeddings.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
+    bb = DinoBackbone(model, input_size=32)
     mean = (np.array([0.485, 0.456, 0.406]) * 255).round()
     bb.describe(np.full((48, 64, 3), mean, np.uint8), np.array([[10.0, 10.0]]))
-    assert tuple(vit.seen.shape) == (1, 3, 32, 32)
-    assert vit.seen.abs().max() < 0.02  # the ImageNet mean colour maps to ~0
+    assert tuple(seen[0].shape) == (1, 3, 32, 32)
+    assert seen[0].abs().max() < 0.02  # the ImageNet mean colour maps to ~0
     with pytest.raises(ValueError, match="multiple of the patch size"):
-        DinoBackbone(vit, input_size=30)
+        DinoBackbone(model, input_size=30)
 
 
-def test_missing_dino_weights_say_which_file_to_place_where(tmp_path, monkeypatch):
+def test_missing_dino_weights_name_the_path_and_the_files(tmp_path, monkeypatch, tiny_folder):
     monkeypatch.setenv("MSGBENCH_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
     monkeypatch.delenv("MSGBENCH_DINO_WEIGHTS", raising=False)
-    expected = tmp_path / "cache" / "weights" / "vit_small_patch14_dinov2.lvd142m.safetensors"
+    expected = tmp_path / "cache" / "weights" / "dinov2-small"
     with pytest.raises(MissingWeightsError) as err:
-        load_dino()  # fails before timm is needed
+        load_dino()
     msg = str(err.value)
-    assert str(expected) in msg and "model.safetensors" in msg and "timm/vit_small_patch14_dinov2.lvd142m" in msg
-    assert "MSGBENCH_DINO_WEIGHTS" in msg
-    missing = tmp_path / "nowhere.safetensors"
+    assert f"in the folder {expected}" in msg and "config.json and model.safetensors" in msg
+    assert "facebook/dinov2-small" in msg and "MSGBENCH_DINO_WEIGHTS" in msg and "dino_weights" in msg
+    missing = tmp_path / "nowhere"
     monkeypatch.setenv("MSGBENCH_DINO_WEIGHTS", str(missing))
-    with pytest.raises(MissingWeightsError, match="nowhere.safetensors, which does not exist"):
+    with pytest.raises(MissingWeightsError, match=f"names {missing}, which does not exist. Expected there: "
+                                                  "config.json and model.safetensors"):
         resolve_weights()
-    expected.parent.mkdir(parents=True)
-    expected.write_bytes(b"placeholder")
+    half = tmp_path / "half"
+    half.mkdir()
+    (half / "config.json").write_text("{}")
+    with pytest.raises(MissingWeightsError, match="weights option names .*half, which is a folder without "
+                                                  "model.safetensors"):
+        resolve_weights(half)
     monkeypatch.delenv("MSGBENCH_DINO_WEIGHTS")
+    tiny_folder.rename(expected.parent.mkdir(parents=True) or expected)
     assert resolve_weights() == expected  # the default place is found
+
+
+def test_dino_needs_neither_timm_nor_torchvision_nor_transformers(tiny_folder):
+    import subprocess
+    import sys
+
+    code = ("import sys; from msgbench.perception.dino import load_dino; import numpy as np;"
+            f"bb = load_dino({str(tiny_folder)!r}, input_size=32);"
+            "bb.describe(np.zeros((32, 32, 3), np.uint8), np.array([[4.0, 4.0]]));"
+            "print(','.join(m for m in ('timm', 'torchvision', 'transformers') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == ""
 
 
 def test_scene_variation_options_are_validated():

@@ -137,3 +137,31 @@ def test_default_scene_is_unchanged_by_the_new_options():
     spec = get_task("StackCube")
     assert np.array_equal(_image(spec, None), _image(spec, {"textured": False, "instance": 0, "clutter": 0,
                                                             "environment": 0}))
+
+
+def test_dino_frames_run_on_a_tiny_local_model(pick_demos, tmp_path, monkeypatch):
+    """The dino path end to end in a rendered scene, on a tiny randomly initialised DINOv2
+    written locally in facebook/dinov2-small's format and found through the environment
+    variable: references, descriptors, matching, fit and the record (random features, so
+    the estimate's quality is not checked)."""
+    from msgbench.perception.dinov2 import Dinov2Config, random_dinov2
+
+    folder = random_dinov2(Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
+                                        patch_size=8, image_size=64)).save_folder(tmp_path / "dinov2-tiny")
+    monkeypatch.setenv("MSGBENCH_DINO_WEIGHTS", str(folder))
+    spec = get_task("PickCube")
+    source = KeypointFrameSource.from_demo(spec, pick_demos.demos[0], "dino", camera=CAMERA,
+                                           backbone_options={"input_size": 64})
+    assert source.backbone.name == "dino" and source.backbone.source == str(folder)
+    env = make_env(spec, variation={"textured": True}, **CAMERA.env_kwargs())
+    try:
+        env.reset(seed=SCENE_SEEDS[0])
+        source.reset(env, spec)
+        est = source.read(env, ["cube", "goal"])
+    finally:
+        env.close()
+    assert est["cube"].shape == (1, 7) and torch.isfinite(est["cube"]).all()
+    record = source.diagnostics[-1]
+    assert record["frames"]["cube"][0]["source"] in ("estimate", "low_confidence")
+    assert record["frames"]["goal"][0]["source"] == "ground_truth"
+    assert record["describe_ms"] > 0

@@ -194,3 +194,14 @@ def test_variations_and_keypoint_frames_make_their_own_cells(tmp_path):
     assert sift[0].method.label() == "object_frame+frames=sift"
     assert {s.id for c in sift for k in c.streams for s in k} <= {s.id for c in cells if c.method.frames == "sim"
                                                                   for k in c.streams for s in k}
+
+
+def test_dino_weights_is_a_perception_option_that_only_keypoint_cells_key_on(tmp_path):
+    text = GOOD + "  - {baseline: object_frame, frames: dino}\n"
+    cells = _one(text, tmp_path)
+    dino = [c for c in cells if c.method.frames == "dino"]
+    assert "dino_weights" not in dino[0].perception  # unset: the keys it came after hold
+    named = _one(text + "perception: {dino_weights: /models/dinov2-small}\n", tmp_path)
+    assert [c for c in named if c.method.frames == "dino"][0].perception["dino_weights"] == "/models/dinov2-small"
+    changed = {c.key for c in named} ^ {c.key for c in cells}
+    assert len(changed) == 2 * len(dino)  # the dino cells, and no others

@@ -1,15 +1,18 @@
-"""The ``dino`` backbone: a DINO ViT's patch features, upsampled to pixels.
+"""The ``dino`` backbone: DINOv2 patch features, upsampled to pixels.
 
-The model is a timm ViT (default ``vit_small_patch14_dinov2.lvd142m``, DINOv2 ViT-S/14;
-``vit_small_patch8_224.dino`` is DINO ViT-S/8). Weights come only from local files, in
-this order: the ``weights`` argument, ``$MSGBENCH_DINO_WEIGHTS``, the default file
-``<msgbench cache>/weights/<arch>.safetensors``, and the Hugging Face cache
-(``timm/<arch>``, ``model.safetensors``). Nothing is downloaded, and random weights are
-used only when asked for by name (``allow_random=True``, for plumbing tests and timing).
+The network is msgbench's own torch DINOv2 (:mod:`msgbench.perception.dinov2`): it needs
+neither timm nor torchvision nor transformers, only torch and safetensors. Weights come
+only from local files, found in this order:
 
-timm is imported only here and only when a model is built. On the CPU torch wheel that
-msgbench pins, PyPI's torchvision (which timm imports) fails to load, so timm is not a
-dependency: install a timm with a torchvision that matches your torch to use real DINO.
+1. the ``weights`` argument (a suite's ``perception: {dino_weights: PATH}``);
+2. ``$MSGBENCH_DINO_WEIGHTS``;
+3. the default folder ``<msgbench cache>/weights/dinov2-small/``;
+4. the Hugging Face cache's copy of ``facebook/dinov2-small``.
+
+A path is a Hugging Face model folder (``config.json`` and ``model.safetensors``, as the
+repo ``facebook/dinov2-small`` ships them) or a timm checkpoint file (``model.safetensors``
+of ``timm/vit_small_patch14_dinov2.lvd142m``). Nothing is downloaded, and random weights
+are used only when asked for by name (``allow_random=True``, for timing).
 """
 
 from __future__ import annotations
@@ -19,60 +22,75 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_ARCH = "vit_small_patch14_dinov2.lvd142m"
 WEIGHTS_ENV = "MSGBENCH_DINO_WEIGHTS"
+DEFAULT_FOLDER = "dinov2-small"
+HF_REPO = "facebook/dinov2-small"
+TIMM_REPO = "timm/vit_small_patch14_dinov2.lvd142m"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class MissingWeightsError(FileNotFoundError):
-    """No local DINO weight file was found (the message says which file to put where)."""
+    """No local DINOv2 weights were found (the message says which files to put where)."""
 
 
-def default_weights_path(arch: str = DEFAULT_ARCH) -> Path:
+def default_weights_path() -> Path:
     from msgbench.data.demos import cache_root
 
-    return cache_root() / "weights" / f"{arch}.safetensors"
+    return cache_root() / "weights" / DEFAULT_FOLDER
 
 
-def _hf_cached(arch: str) -> Path | None:
+def _expected_files(path: Path) -> str:
+    return (f"config.json and model.safetensors of the Hugging Face repo {HF_REPO} in the folder {path}, "
+            f"or a timm checkpoint file (model.safetensors of {TIMM_REPO})")
+
+
+def _hf_cached() -> Path | None:
     try:
         from huggingface_hub import try_to_load_from_cache
     except ImportError:
         return None
-    hit = try_to_load_from_cache(repo_id=f"timm/{arch}", filename="model.safetensors")
-    return Path(hit) if isinstance(hit, str) and Path(hit).is_file() else None
+    hits = [try_to_load_from_cache(repo_id=HF_REPO, filename=f) for f in ("config.json", "model.safetensors")]
+    if all(isinstance(h, str) and Path(h).is_file() for h in hits):
+        return Path(hits[1]).parent
+    return None
 
 
-def resolve_weights(arch: str = DEFAULT_ARCH, weights: str | os.PathLike | None = None) -> Path:
-    """The local weight file for ``arch`` (see the module docstring for the search order).
+def _usable(path: Path) -> bool:
+    if path.is_dir():
+        return (path / "model.safetensors").is_file() and (path / "config.json").is_file()
+    return path.is_file()
+
+
+def resolve_weights(weights: str | os.PathLike | None = None) -> Path:
+    """The local DINOv2 weights: a model folder or a checkpoint file (see the module
+    docstring for the search order).
 
     Raises:
-        MissingWeightsError: a named file does not exist, or no file was found.
+        MissingWeightsError: a named path does not hold the files, or none was found.
     """
     named = weights if weights is not None else os.environ.get(WEIGHTS_ENV) or None
     if named is not None:
         path = Path(named).expanduser()
-        if not path.is_file():
-            origin = "weights argument" if weights is not None else f"${WEIGHTS_ENV}"
-            raise MissingWeightsError(
-                f"DINO weights: the {origin} names {path}, which does not exist. Place the timm "
-                f"checkpoint of {arch} (model.safetensors from the Hugging Face repo timm/{arch}) there."
-            )
+        if not _usable(path):
+            origin = "weights option" if weights is not None else f"${WEIGHTS_ENV}"
+            what = ("is a folder without " + " and ".join(f for f in ("config.json", "model.safetensors")
+                                                          if not (path / f).is_file())
+                    if path.is_dir() else "does not exist")
+            raise MissingWeightsError(f"DINOv2 weights: the {origin} names {path}, which {what}. "
+                                      f"Expected there: {_expected_files(path)}.")
         return path
-    default = default_weights_path(arch)
-    if default.is_file():
+    default = default_weights_path()
+    if _usable(default):
         return default
-    cached = _hf_cached(arch)
+    cached = _hf_cached()
     if cached is not None:
         return cached
     raise MissingWeightsError(
-        f"DINO weights for {arch} not found. Place the file model.safetensors of the Hugging Face "
-        f"repo timm/{arch} at {default} (or anywhere, and set ${WEIGHTS_ENV} to it, or pass "
-        f"weights=PATH), or put it in the Hugging Face cache (~/.cache/huggingface/hub/"
-        f"models--timm--{arch}). msgbench never downloads weights and never uses random ones "
-        f"unless asked (allow_random=True)."
-    )
+        f"DINOv2 weights not found. Put config.json and model.safetensors of the Hugging Face repo {HF_REPO} "
+        f"in the folder {default}, or set ${WEIGHTS_ENV} (or a suite's perception: {{dino_weights: PATH}}) to "
+        f"such a folder or to a timm checkpoint file (model.safetensors of {TIMM_REPO}). msgbench never "
+        f"downloads weights.")
 
 
 class DinoBackbone:
@@ -84,13 +102,15 @@ class DinoBackbone:
     asked pixels, and L2-normalised.
 
     Args:
-        model: a timm-style ViT: ``forward_features(x) -> (1, prefix + h * w, C)``,
-            ``num_prefix_tokens`` and ``patch_embed.patch_size``.
+        model: a ViT with timm's feature interface, e.g. :class:`~msgbench.perception.dinov2.Dinov2`:
+            ``forward_features(x) -> (1, prefix + h * w, C)``, ``num_prefix_tokens`` and
+            ``patch_embed.patch_size``.
         input_size: side (pixels) of the network's input.
         random_weights: the model's weights are random (named in ``name``).
+        source: where the weights came from (for records).
     """
 
-    def __init__(self, model, input_size: int = 224, random_weights: bool = False, arch: str = DEFAULT_ARCH):
+    def __init__(self, model, input_size: int = 224, random_weights: bool = False, source: str = ""):
         import torch
 
         self.model = model.eval()
@@ -98,7 +118,7 @@ class DinoBackbone:
         self.patch = int(patch[0] if isinstance(patch, (tuple, list)) else patch)
         if input_size % self.patch:
             raise ValueError(f"input_size must be a multiple of the patch size {self.patch}, got {input_size}")
-        self.input_size, self.random_weights, self.arch = int(input_size), bool(random_weights), arch
+        self.input_size, self.random_weights, self.source = int(input_size), bool(random_weights), source
         self.name = "dino (random weights)" if random_weights else "dino"
         self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
@@ -138,31 +158,23 @@ class DinoBackbone:
         return self.describe(rgb, uv)[None]
 
 
-def load_dino(arch: str = DEFAULT_ARCH, weights: str | os.PathLike | None = None, input_size: int = 224,
+def load_dino(weights: str | os.PathLike | None = None, input_size: int = 224,
               allow_random: bool = False) -> DinoBackbone:
-    """A :class:`DinoBackbone` with timm's ``arch`` and local weights.
+    """A :class:`DinoBackbone` with local DINOv2 weights.
 
     Args:
-        arch: a timm model name with its pretrained tag.
-        weights: a local weight file (see :func:`resolve_weights`).
-        allow_random: no weight file needed; the model keeps its random initialisation.
+        weights: a model folder or checkpoint file (see :func:`resolve_weights`).
+        input_size: side of the network's input (pixels; a multiple of the patch size).
+        allow_random: no weights needed; a randomly initialised ViT-S/14 (timing only).
 
     Raises:
-        MissingWeightsError: no weight file (and allow_random is False).
-        ImportError: timm is not installed (the message says why it is not a dependency).
+        MissingWeightsError: no weights found (and allow_random is False).
+        ValueError: the files hold no supported DINOv2 (the message names the tensor).
     """
-    path = None if allow_random else resolve_weights(arch, weights)
-    try:
-        import timm
-    except ImportError as err:
-        raise ImportError(
-            "the dino backbone needs timm (pip install timm==1.0.31) with a torchvision that "
-            "imports beside your torch; with msgbench's CPU torch==2.13.0 wheel, PyPI's "
-            f"torchvision fails to load, so timm is not installed by default ({err})"
-        ) from err
-    kwargs = {"num_classes": 0, "dynamic_img_size": True}
-    if path is None:
-        model = timm.create_model(arch, pretrained=False, **kwargs)
-    else:
-        model = timm.create_model(arch, pretrained=True, pretrained_cfg_overlay={"file": str(path)}, **kwargs)
-    return DinoBackbone(model, input_size=input_size, random_weights=path is None, arch=arch)
+    from msgbench.perception.dinov2 import Dinov2Config, load_dinov2, random_dinov2
+
+    if allow_random and weights is None:
+        return DinoBackbone(random_dinov2(Dinov2Config()), input_size=input_size, random_weights=True,
+                            source="random ViT-S/14")
+    path = resolve_weights(weights)
+    return DinoBackbone(load_dinov2(path), input_size=input_size, source=str(path))

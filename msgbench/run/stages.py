@@ -210,8 +210,10 @@ def keypoint_source(cell: Cell, spec, demos):
 
     p = cell.perception
     camera = CameraConfig()
+    backbone = {"weights": p["dino_weights"]} if cell.method.frames == "dino" and p.get("dino_weights") else None
     inner = KeypointFrameSource.from_demo(spec, demos.demos[0], cell.method.frames, camera=camera,
-                                          variation=dict(p["reference"]), min_confidence=p["min_confidence"])
+                                          variation=dict(p["reference"]), min_confidence=p["min_confidence"],
+                                          backbone_options=backbone)
     return MeasuredSource(inner, p["symmetry"]), camera.env_kwargs(), dict(cell.variation_options)
 
 

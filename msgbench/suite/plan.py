@@ -183,8 +183,9 @@ def make_plan(suite: Suite) -> Plan:
                             job = StreamJob(dj, c, cfg, train, suite.train.epochs)
                             jobs.append(stream_jobs.setdefault(job.id, job))
                         skills.append(tuple(jobs))
+                    # exclude_none: an unset option (dino_weights) keeps the keys it came after
                     for vname, voptions in suite.variations.items():
                         cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
                                           eval_opts, suite.traces.episodes, vname, dict(voptions),
-                                          suite.perception.model_dump()))
+                                          suite.perception.model_dump(exclude_none=True)))
     return Plan(suite, cells, demo_jobs, stream_jobs)

@@ -153,6 +153,8 @@ class PerceptionOptions(Strict):
     reference: dict[str, Any] = Field(default_factory=lambda: {"textured": True})
     min_confidence: float = Field(0.5, ge=0, le=1)
     symmetry: str = "C1"
+    dino_weights: str | None = Field(None, description="DINOv2 weights: a model folder or checkpoint file "
+                                     "(default: $MSGBENCH_DINO_WEIGHTS, then the cache's weights/dinov2-small)")
 
 
 class RunOptions(Strict):
