@@ -185,6 +185,20 @@ def test_viewer_serves_the_episodes_and_the_slider_moves_the_scene(recorded):
         viewer.picker.value = viewer.picker.options[1 - viewer.episodes.index(find_traces(recorded["cell"] / "particle_2d")[0])]
         assert viewer.trace.meta["weighting"] == "logvar_2d" and viewer.slider.value == 0
         assert "/world/chunk/particles/grasp/cube" not in viewer.nodes  # K=1: no particles
+        # the picker's labels: task, method, seed and outcome; the outcome filter
+        outcomes = {w: "success" if e.success else "failure" for w, (e, _) in recorded["episodes"].items()}
+        assert sorted(viewer.picker.options) == sorted(f"PickCube · msg:flow:{w} · seed {SEED} · {o}"
+                                                       for w, o in outcomes.items())
+        for outcome in ("success", "failure"):
+            viewer.outcome.value = outcome  # what a client's dropdown does
+            want = [w for w, o in outcomes.items() if o == outcome]
+            if want:
+                assert sorted(o.split(" · ")[1] for o in viewer.picker.options) == sorted(f"msg:flow:{w}" for w in want)
+                assert viewer.trace.meta["weighting"] in want
+            else:
+                assert viewer.info.content.startswith(f"**no {outcome} episodes**")
+        viewer.outcome.value = "all"
+        assert len(viewer.picker.options) == 2
     finally:
         viewer.stop()
     with pytest.raises(ConnectionRefusedError):  # nothing listens there any more
@@ -192,6 +206,21 @@ def test_viewer_serves_the_episodes_and_the_slider_moves_the_scene(recorded):
     with socket.socket() as s:  # and a new server can take the port (closed connections may linger in TIME_WAIT)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
+
+
+def test_episode_labels_are_unique_and_name_what_tells_them_apart():
+    from msgbench.viz.viewer import episode_labels
+
+    base = dict(task="PickCube", method="MSG flow", seed=10000, success=True)
+    metas = [dict(base, demos=5), dict(base, demos=10), dict(base, demos=10, success=False),
+             dict(base, composer="flow", method=None, weighting="constant", seed=3), dict(base, demos=5)]
+    assert episode_labels(metas) == [
+        "PickCube · MSG flow · seed 10000 · success · demos 5 #1",
+        "PickCube · MSG flow · seed 10000 · success · demos 10",
+        "PickCube · MSG flow · seed 10000 · failure",
+        "PickCube · msg:flow:constant · seed 3 · success",
+        "PickCube · MSG flow · seed 10000 · success · demos 5 #2",
+    ]
 
 
 def _rgb(path):

@@ -107,7 +107,7 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files | None:
     with tempfile.TemporaryDirectory(prefix="msgbench-trace-") as root:
         record_episode(episode, spec, Path(root) / name, stream_labels=labels,
                        meta=dict(cell=cell.key, method=cell.method.label(), task=spec.name,
-                                 seed=cell.seed, demos=cell.n_demos))
+                                 train_seed=cell.seed, demos=cell.n_demos, variation=cell.variation))
         return pack_folder(Path(root))
 
 

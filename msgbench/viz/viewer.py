@@ -4,7 +4,10 @@ per-stream toggles and a weights plot. It reads episode traces (``.npz``), never
     serve(path, host="127.0.0.1", port=None) -> Viewer   # .url, .stop()
 
 ``path`` is one episode (its ``.npz`` or ``.rrd``), a cell folder, or a suite's results
-folder (searched recursively). ``msgbench view PATH`` serves it until Ctrl-C.
+folder (searched recursively). ``msgbench view PATH`` serves it until Ctrl-C. The picker
+names each episode by task, method, evaluation seed and outcome (``PickCube · msg:flow:
+exponential · seed 10000 · success``), and an outcome filter lists only the successes or
+the failures.
 
 Scene nodes (``<skill>/<label>`` names a stream, as in the recordings):
 ``/world/ee``, ``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed
@@ -31,10 +34,39 @@ def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def _episode_label(path: Path, root: Path, trace_meta: dict) -> str:
-    rel = path.relative_to(root) if path.is_relative_to(root) else Path(path.name)
-    mark = "success" if trace_meta.get("success") else "failure"
-    return f"{rel.with_suffix('')} ({mark})"
+OUTCOMES = ("all", "success", "failure")
+
+
+def _method(meta: dict) -> str:
+    if meta.get("method"):
+        return str(meta["method"])
+    parts = [str(meta[k]) for k in ("composer", "weighting") if meta.get(k)]
+    return ":".join(["msg", *parts]) if parts else "?"
+
+
+def episode_label(meta: dict) -> str:
+    """``task · method · seed S · success|failure`` from a trace's meta."""
+    outcome = "success" if meta.get("success") else "failure"
+    return f"{meta.get('task', '?')} · {_method(meta)} · seed {meta.get('seed', '?')} · {outcome}"
+
+
+def episode_labels(metas: list[dict]) -> list[str]:
+    """One label per episode, unique: where two read the same, the options that tell them
+    apart (demos, training seed, scene) are added, and a number as the last resort."""
+    labels = [episode_label(m) for m in metas]
+    for key, name in (("demos", "demos"), ("train_seed", "train seed"), ("variation", "scene")):
+        for label in {x for x in labels if labels.count(x) > 1}:
+            group = [i for i, x in enumerate(labels) if x == label]
+            if len({str(metas[i].get(key)) for i in group}) > 1:
+                for i in group:
+                    labels[i] = f"{label} · {name} {metas[i].get(key, '?')}"
+    twice = {x for x in labels if labels.count(x) > 1}
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        if label in twice:
+            seen[label] = seen.get(label, 0) + 1
+            labels[i] = f"{label} #{seen[label]}"
+    return labels
 
 
 class Viewer:
@@ -63,10 +95,14 @@ class Viewer:
         self.nodes: dict = {}
         self.toggles: dict = {}
         self._gui_episode: list = []
-        metas = [read_meta(p) for p in self.episodes]
-        self._labels = [_episode_label(p, self._root, m) for p, m in zip(self.episodes, metas)]
+        self.metas = [read_meta(p) for p in self.episodes]
+        self._labels = episode_labels(self.metas)
         gui = self.server.gui
+        n_ok = sum(bool(m.get("success")) for m in self.metas)
+        self.outcome = gui.add_dropdown(f"outcome ({n_ok} of {len(self.metas)} succeeded)", OUTCOMES,
+                                        initial_value="all")
         self.picker = gui.add_dropdown("episode", self._labels, initial_value=self._labels[0])
+        self.outcome.on_update(lambda _: self.filter(self.outcome.value))
         self.slider = gui.add_slider("step", min=0, max=1, step=1, initial_value=0)
         self.show_particles = gui.add_checkbox("particles", True)
         self.show_composed = gui.add_checkbox("composed chunk", True)
@@ -80,6 +116,33 @@ class Viewer:
         self.select(0)
 
     # ---------------------------------------------------------------- episode
+    def shown(self, outcome: str | None = None) -> list[int]:
+        """Indices of the episodes the picker lists under ``outcome`` (default: the filter's)."""
+        outcome = self.outcome.value if outcome is None else outcome
+        if outcome == "all":
+            return list(range(len(self.episodes)))
+        want = outcome == "success"
+        return [i for i, m in enumerate(self.metas) if bool(m.get("success")) == want]
+
+    def filter(self, outcome: str) -> None:
+        """List only the episodes of ``outcome`` (all, success, failure) in the picker; the
+        shown episode moves to the first of them if it is not one. With none, the picker
+        keeps its list and the info panel says so."""
+        if outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
+        with self._lock:
+            if self.outcome.value != outcome:
+                self.outcome.value = outcome  # calls filter again through the dropdown's callback
+                return
+            keep = self.shown(outcome)
+            if not keep:
+                self.info.content = f"**no {outcome} episodes** among the {len(self.episodes)} here"
+                return
+            self.picker.options = tuple(self._labels[i] for i in keep)
+            current = self._labels.index(self.picker.value) if self.picker.value in self._labels else -1
+            if current not in keep:
+                self.select(keep[0])
+
     def select(self, index: int) -> None:
         """Show episode ``index`` of :attr:`episodes`, at step 0."""
         with self._lock:
@@ -204,7 +267,7 @@ class Viewer:
         rows = [f"| {lab} | " + " | ".join(f"{v:.2f}" for v in w[f]) + " |"
                 for f, lab in enumerate(t.labels(k)[: int(t.n_streams[c])])]
         p = t.step_progress[min(i, t.steps - 1)] if t.steps else float("nan")
-        head = (f"**{m['task']}** seed {m['seed']}: {'success' if m['success'] else 'failure'}  \n"
+        head = (f"**{m['task']}** {_method(m)}, seed {m['seed']}: {'success' if m['success'] else 'failure'}  \n"
                 f"step {i}/{t.steps}, call {c}, skill {t.skill_names[k]}, progress {p:.2f}")
         extra = ", ".join(f"{key} {m[key]}" for key in ("composer", "weighting") if key in m)
         table = ["", "| stream | pos | rot | grip |", "|---|---|---|---|", *rows]
