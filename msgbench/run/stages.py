@@ -138,13 +138,19 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     source, env_kwargs, variation = None, {}, dict(cell.variation_options)
     if cell.method.frames != "sim":
         source, env_kwargs, variation = keypoint_source(cell, spec, demos)
-    env = make_env(spec, variation=variation or None, **env_kwargs)
+    camera = bool(getattr(cell, "trace_camera", False)) and cell.trace_episodes > 0
+    if camera:  # a render backend for the traced episodes' camera images
+        from msgbench.tasks.scene_meshes import camera_env_kwargs
+
+        env_kwargs = {**env_kwargs, **camera_env_kwargs()}
+    env = make_env(spec, render=camera, variation=variation or None, **env_kwargs)
     rows, traces = [], {}
     try:
         for i, seed in enumerate(cell.eval_seeds):
             traced = i < cell.trace_episodes
             cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                                max_steps=ev["max_steps"], record_objects=traced, record_chunks=traced)
+                                max_steps=ev["max_steps"], record_objects=traced, record_chunks=traced,
+                                record_scene=traced, record_camera=traced and camera)
             ep = run_episode(spec, env, policy, seed, cfg, frame_source=source)
             rows.append(dict(episode=i, seed=seed, success=bool(ep.success), steps=int(ep.steps),
                              wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))

@@ -11,6 +11,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 import msgbench.geometry as g
@@ -59,6 +60,8 @@ class RolloutConfig:
     max_steps: int | None = None
     record_objects: bool = False  # traces: world poses of the skills' frames at every step
     record_chunks: bool = False  # traces: every predicted chunk (poses, gripper, progress)
+    record_scene: bool = False  # traces: every body's mesh once, and its world pose at every step
+    record_camera: bool = False  # traces: a camera image at every step (needs a render-capable env)
 
     def __post_init__(self) -> None:
         if self.frames not in FRAME_RULES:
@@ -82,6 +85,13 @@ class Episode:
             frames the skills use, read through the spec's frame readers; else None.
         chunks: with ``record_chunks``, each call's Chunk (poses (B, T_p, 7), gripper and
             progress (B, T_p); its diagnostics stay in ``diagnostics``); else None.
+        scene_meshes: with ``record_scene``, body name -> {"vertices" (V, 3) float32 in
+            the body's frame, "faces" (F, 3) int32, "color" (4,) float32 rgba}, read once
+            after the reset (:func:`msgbench.tasks.scene_meshes.scene_meshes`); else None.
+        scene_poses: with ``record_scene``, body name -> (steps + 1, 7) float64 world
+            poses, after the reset and after every step; else None.
+        camera: with ``record_camera``, (H, W, 3) uint8 images, after the reset and after
+            every step; else None.
     """
 
     seed: int
@@ -96,6 +106,9 @@ class Episode:
     diagnostics: list[dict[str, Any]]
     objects: dict[str, torch.Tensor] | None = None
     chunks: list[Chunk] | None = None
+    scene_meshes: dict[str, dict[str, Any]] | None = None
+    scene_poses: dict[str, torch.Tensor] | None = None
+    camera: list[Any] | None = None
 
     def summary(self) -> dict[str, Any]:
         return dict(seed=self.seed, success=self.success, steps=self.steps,
@@ -133,6 +146,14 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
     traj, grips, skills, calls, diags, timeouts = [ee], [], [], [], [], []
     objects = {n: [spec.frames[n](env).to(DTYPE)] for n in names} if config.record_objects else None
     chunks = [] if config.record_chunks else None
+    meshes = scene = camera = None
+    if config.record_scene or config.record_camera:
+        from msgbench.tasks import scene_meshes as sm
+    if config.record_scene:
+        meshes = sm.scene_meshes(env)
+        scene = {n: [p] for n, p in sm.scene_poses(env, list(meshes)).items()}
+    if config.record_camera:
+        camera = [sm.camera_image(env)]
     steps, ended = 0, False
     last = spec.n_skills - 1
     while steps < max_steps and not (config.stop_on_success and bool(success.all())):
@@ -157,6 +178,11 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
             if objects is not None:
                 for name, poses in objects.items():
                     poses.append(spec.frames[name](env).to(DTYPE))
+            if scene is not None:
+                for name, pose in sm.scene_poses(env, list(scene)).items():
+                    scene[name].append(pose)
+            if camera is not None:
+                camera.append(sm.camera_image(env))
             grips.append(grip)
             skills.append(skill.clone())
             success |= torch.as_tensor(info["success"]).reshape(B).bool()
@@ -188,5 +214,6 @@ def run_episode(spec: TaskSpec, env, policy: Policy, seed: int, config: RolloutC
         skill=torch.stack(skills, -1)[0] if skills else torch.zeros(0, dtype=torch.long),
         calls=calls, diagnostics=diags,
         objects=None if objects is None else {n: torch.stack(p, 1)[0] for n, p in objects.items()},
-        chunks=chunks,
+        chunks=chunks, scene_meshes=meshes, camera=camera,
+        scene_poses=None if scene is None else {n: torch.as_tensor(np.stack(p)) for n, p in scene.items()},
     )
