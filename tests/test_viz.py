@@ -14,6 +14,8 @@ from msgbench.viz.schedules import demo_weights, plot_weight_schedules
 SEED = 10_000
 MAX_STEPS, SWITCH_AT = 48, 24  # the skill timeout moves the episode into its second skill
 PARTICLES = 4
+CAMERA_STEPS = 6
+ARM = (0.9, 0.92, 0.93)  # the Panda's links: the base colour of their largest visual part
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
     starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in pick_demos.demos])
     cell = tmp_path_factory.mktemp("cell")
     rollout = RolloutConfig(max_steps=MAX_STEPS, skill_timeouts=[SWITCH_AT, MAX_STEPS],
-                            record_objects=True, record_chunks=True)
+                            record_objects=True, record_chunks=True, record_scene=True)
     env = make_env(spec)
     try:
         env.reset(seed=SEED)
@@ -62,9 +64,21 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
                                      stream_labels=[["cube"], ["goal"]])
     finally:
         env.close()
+    # camera images: a short episode in a render-capable env (traces: {camera: true})
+    from msgbench.tasks.scene_meshes import camera_env_kwargs
+
+    env = make_env(spec, render=True, **camera_env_kwargs())
+    try:
+        camera = run_episode(spec, env, SingleStreamPolicy([s[1] for s in skills]), SEED,
+                             RolloutConfig(max_steps=CAMERA_STEPS, record_objects=True, record_chunks=True,
+                                           record_scene=True, record_camera=True))
+        camera_path = record_episode(camera, spec, tmp_path_factory.mktemp("camera") / "ep.rrd",
+                                     stream_labels=[["cube"], ["goal"]])
+    finally:
+        env.close()
     checkpoints = [stream_path(pick_demos, c, cfg, train, root=demo_cache) for c in choices]
     return {"spec": spec, "cell": cell, "episodes": out, "start_cube": start_cube, "plain": plain,
-            "single": single_path, "checkpoints": checkpoints}
+            "single": single_path, "checkpoints": checkpoints, "camera": (camera, camera_path)}
 
 
 def _read_rrd(path):
@@ -306,3 +320,181 @@ def test_schedule_figure_without_data_says_so(tmp_path):
         centre = img[h // 2 - 20: h // 2 + 20, panel * quarter + 60: (panel + 1) * quarter - 60]
         inner = img[80: h - 80, panel * quarter + 60: (panel + 1) * quarter - 60]
         assert (centre < 160).sum() > 20 and (inner < 160).sum() == (centre < 160).sum(), panel
+
+
+# ---------------------------------------------------------------- the scene
+def _static(path):
+    """Entity path -> {column: value} of every static chunk (one row each)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict] = {}
+    for chunk in RrdReader(path).stream().collect().stream().to_chunks():
+        if chunk.is_static:
+            cols = chunk.to_record_batch().to_pydict()
+            out.setdefault(chunk.entity_path, {}).update({k: v[-1] for k, v in cols.items()})
+    return out
+
+
+LINKS = [f"panda/panda_link{i}" for i in range(8)] + ["panda/panda_hand", "panda/panda_leftfinger",
+                                                      "panda/panda_rightfinger"]
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_scene_meshes_are_the_simulators_own_geometry():
+    from msgbench.tasks.env import make_env
+    from msgbench.tasks.registry import get_task
+    from msgbench.tasks.scene_meshes import scene_meshes, scene_poses
+
+    spec = get_task("PickCube")
+    env = make_env(spec)  # no render backend: colours come from a render-capable twin
+    rendered = make_env(spec, render=True)
+    try:
+        env.reset(seed=SEED)
+        rendered.reset(seed=SEED)
+        meshes, poses = scene_meshes(env), scene_poses(env)
+        u = env.unwrapped
+        assert set(meshes) == set(LINKS) | {"table-workspace", "ground", "cube", "goal_site"}
+        assert "panda/panda_hand_tcp" in poses and "panda/panda_hand_tcp" not in meshes  # no geometry
+        for name, m in meshes.items():
+            assert m["vertices"].dtype == np.float32 and m["faces"].dtype == np.int32 and m["color"].shape == (4,)
+            assert m["faces"].min() >= 0 and m["faces"].max() < len(m["vertices"]), name
+        assert sum(len(m["vertices"]) for m in meshes.values()) < 2000  # compact: convex hulls and primitives
+        half = float(u.cube_half_size)  # the cube's collision box, in its own frame
+        assert np.allclose(np.abs(meshes["cube"]["vertices"]), half, atol=1e-6) and len(meshes["cube"]["vertices"]) == 8
+        radius = np.linalg.norm(meshes["goal_site"]["vertices"], axis=1)  # visual only: the goal marker's sphere
+        assert np.allclose(radius, float(u.goal_thresh), rtol=1e-3)
+        assert np.allclose(meshes["cube"]["color"], [1, 0, 0, 1]) and np.allclose(meshes["goal_site"]["color"], [0, 1, 0, 1])
+        for link in LINKS:
+            assert np.allclose(meshes[link]["color"][:3], ARM, atol=0.01), link
+        # a render-capable env gives the same meshes and colours from its own materials
+        again = scene_meshes(rendered)
+        assert set(again) == set(meshes)
+        for name in meshes:
+            assert np.array_equal(again[name]["vertices"], meshes[name]["vertices"]), name
+            assert np.allclose(again[name]["color"], meshes[name]["color"], atol=1e-3), name
+        assert np.allclose(poses["cube"], spec.frames["cube"](env)[0].numpy(), atol=1e-6)
+        assert np.allclose(poses["panda/panda_hand"], u.agent.robot.links_map["panda_hand"].pose.raw_pose[0].numpy())
+        assert all(p.shape == (7,) and p.dtype == np.float64 for p in poses.values())
+    finally:
+        env.close()
+        rendered.close()
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_recordings_hold_the_scene_as_meshes_that_move(recorded):
+    ep, path = recorded["episodes"]["particle_2d"]
+    S = ep.steps
+    assert set(ep.scene_meshes) >= set(LINKS) | {"cube", "table-workspace"}
+    assert all(p.shape == (S + 1, 7) and p.dtype == torch.float64 for p in ep.scene_poses.values())
+    assert torch.allclose(ep.scene_poses["cube"], ep.objects["cube"], atol=1e-6)
+    static, data = _static(path), _read_rrd(path)
+    for body, mesh in ep.scene_meshes.items():
+        entity = f"/world/scene/{body}"
+        assert np.allclose(np.array(static[entity]["Mesh3D:vertex_positions"]), mesh["vertices"], atol=1e-6)
+        assert len(static[entity]["Mesh3D:triangle_indices"]) == len(mesh["faces"])
+        assert static[entity]["Mesh3D:albedo_factor"][0] >> 24 == round(255 * float(mesh["color"][0]))  # 0xRRGGBBAA
+        poses = ep.scene_poses[body].numpy()
+        if np.ptp(poses, axis=0).max() < 1e-7:  # never moves: one static pose
+            assert np.allclose(static[entity]["Transform3D:translation"][0], poses[0, :3], atol=1e-6), body
+        else:
+            assert data[entity]["step"] == list(range(S + 1)), body
+            got = np.array([t[0] for t in data[entity]["Transform3D:translation"]])
+            assert np.allclose(got, poses[:, :3], atol=1e-6), body
+    assert "/world/scene/panda/panda_link5" in data and "/world/scene/ground" not in data  # the arm moves
+
+    # the viewer shows the same bodies as meshes that follow the slider
+    from msgbench.viz.viewer import serve
+
+    viewer = serve(path)
+    try:
+        assert {f"/world/scene/{b}" for b in ep.scene_meshes} <= set(viewer.nodes)
+        viewer.slider.value = SWITCH_AT
+        for body in ("cube", "panda/panda_hand", "panda/panda_link4"):
+            node, pose = viewer.nodes[f"/world/scene/{body}"], ep.scene_poses[body][SWITCH_AT].numpy()
+            assert np.allclose(node.position, pose[:3], atol=1e-6) and np.allclose(node.wxyz, pose[3:], atol=1e-6)
+    finally:
+        viewer.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_camera_images_are_traced_recorded_and_shown(recorded):
+    from msgbench.tasks.scene_meshes import CAMERA_SIZE
+    from msgbench.viz.trace import EpisodeTrace
+    from msgbench.viz.viewer import serve
+
+    ep, path = recorded["camera"]
+    assert len(ep.camera) == ep.steps + 1 == CAMERA_STEPS + 1
+    trace = EpisodeTrace.load(path)
+    assert trace.camera.shape == (ep.steps + 1, CAMERA_SIZE, CAMERA_SIZE, 3) and trace.camera.dtype == np.uint8
+    assert np.array_equal(trace.camera[-1], ep.camera[-1]) and trace.camera[0].std() > 10  # a scene, not a blank
+    red = (trace.camera[0, ..., 0] > 150) & (trace.camera[0, ..., 1:].max(-1) < 80)
+    assert red.sum() > 5  # the red cube is in view
+    data = _read_rrd(path)
+    assert data["/camera"]["step"] == list(range(ep.steps + 1))
+    assert all(m == ["image/jpeg"] for m in data["/camera"]["EncodedImage:media_type"])
+    viewer = serve(path)
+    try:
+        assert viewer.camera_image is not None
+        viewer.slider.value = ep.steps
+        assert np.array_equal(viewer.camera_image.image, trace.camera[ep.steps])
+    finally:
+        viewer.stop()
+
+
+def _project(camera, points):
+    """World points (N, 3) -> pixels (N, 2) of a viser client's camera (OpenCV axes: +z
+    forward, +y down; fov vertical, radians)."""
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = camera.wxyz
+    rot = Rotation.from_quat([x, y, z, w]).as_matrix()
+    local = (np.asarray(points) - np.asarray(camera.position)) @ rot  # R^T (p - t), row vectors
+    f = camera.image_height / 2 / np.tan(camera.fov / 2)
+    return np.stack([f * local[:, 0] / local[:, 2] + camera.image_width / 2,
+                     f * local[:, 1] / local[:, 2] + camera.image_height / 2], -1)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.skipif(find_chromium() is None, reason="Debian's chromium is not installed (scripts/setup.sh installs it)")
+def test_browser_shows_the_robot_and_the_cube_in_their_colours(recorded, tmp_path):
+    from msgbench.viz.browser import BrowserSession
+    from msgbench.viz.viewer import serve
+
+    ep, path = recorded["episodes"]["particle_2d"]
+    viewer = serve(path)
+    try:
+        viewer.slider.value = 0  # the cube on the table, the arm above it
+        with BrowserSession(viewer.url, ready_text="source weight per call") as page:
+            shot = _rgb(page.capture(tmp_path / "scene.png"))
+            camera = next(iter(viewer.server.get_clients().values())).camera
+            hidden = [n for b in ("cube", *LINKS) for n in [viewer.nodes[f"/world/scene/{b}"]]]
+            for node in hidden:
+                node.visible = False
+            bare = _rgb(page.capture(tmp_path / "no_robot.png"))
+    finally:
+        viewer.stop()
+    assert (camera.image_width, camera.image_height) == (1280, 800) == (shot.shape[1], shot.shape[0])
+    redness = lambda img: img[..., 0] - img[..., 1:].max(-1)  # noqa: E731
+
+    def around(img, uv, r):
+        u, v = np.round(uv).astype(int)
+        return img[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].reshape(-1, 3)
+
+    cube_uv = _project(camera, ep.scene_poses["cube"][0, :3].numpy()[None])[0]
+    assert 0 < cube_uv[0] < 940 and 0 < cube_uv[1] < 800  # left of the control panel
+    red = [int((redness(around(img, cube_uv, 8)) > 100).sum()) for img in (shot, bare)]
+    assert red[0] - red[1] >= 60, red  # red where the cube is, and because of the cube (its frame's x axis is red too)
+    arm = 0
+    for link in ("panda/panda_link3", "panda/panda_link4", "panda/panda_link5", "panda/panda_hand"):
+        uv = _project(camera, ep.scene_poses[link][0, :3].numpy()[None])[0]
+        seen, behind = around(shot, uv, 3), around(bare, uv, 3)
+        grey = (seen.min(-1) > 120) & (seen.max(-1) - seen.min(-1) < 40)  # the links' light grey, shaded
+        changed = np.abs(seen - behind).max(-1) > 30
+        arm += int((grey & changed).sum() >= 25)
+    assert arm >= 3, arm  # the arm's links are drawn where the simulator put them
+    table = (np.abs(bare[200:740, 60:900] - np.array([212, 125, 77])).max(-1) < 60).mean()
+    assert table > 0.1, table  # the table's wood colour fills much of the view

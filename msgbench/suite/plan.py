@@ -107,6 +107,7 @@ class Cell:
     variation: str = "default"
     variation_options: dict[str, Any] = dataclasses.field(default_factory=dict)
     perception: dict[str, Any] = dataclasses.field(default_factory=dict)
+    trace_camera: bool = False  # traced episodes record camera images (not part of the key)
 
     @cached_property
     def key(self) -> str:
@@ -187,5 +188,6 @@ def make_plan(suite: Suite) -> Plan:
                     for vname, voptions in suite.variations.items():
                         cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
                                           eval_opts, suite.traces.episodes, vname, dict(voptions),
-                                          suite.perception.model_dump(exclude_none=True)))
+                                          suite.perception.model_dump(exclude_none=True),
+                                          suite.traces.camera))
     return Plan(suite, cells, demo_jobs, stream_jobs)

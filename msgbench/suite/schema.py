@@ -141,9 +141,11 @@ class EvalOptions(Strict):
 
 
 class TraceOptions(Strict):
-    """Rerun recordings of the first ``episodes`` episodes of each cell (0: none)."""
+    """Rerun recordings of the first ``episodes`` episodes of each cell (0: none); with
+    ``camera``, a camera image at every step of those episodes too."""
 
     episodes: int = Field(0, ge=0)
+    camera: bool = False
 
 
 class PerceptionOptions(Strict):

@@ -1,6 +1,7 @@
 """Screenshots of a web page (the viewer) in Debian's headless chromium.
 
     screenshot(url, out_png, *, size=(1280, 800), ready_text=None, timeout=60.0) -> Path
+    with BrowserSession(url, ready_text=...) as page: page.capture(out_png)  # several captures
 
 Chromium's own ``--screenshot`` fires on a virtual clock, before a websocket app such as
 viser has received its scene, and catches its fade-ins half way. So the page is driven
@@ -78,62 +79,93 @@ def _page_target(port: int, deadline: float) -> str:
     raise BrowserError("chromium opened no page")
 
 
-def screenshot(url: str, out_png: Path, *, size: tuple[int, int] = (1280, 800), ready_text: str | None = None,
-               timeout: float = 60.0, poll: float = 0.5) -> Path:
-    """Load ``url`` in headless chromium and save a PNG of it once it has settled.
+class BrowserSession:
+    """One headless chromium page on ``url``, kept open for several captures (the page
+    stays connected in between, so a test can change the scene and read the client's
+    camera). Use as a context manager; :func:`screenshot` is one capture.
 
     Args:
         url: the page (a loopback address in tests).
-        out_png: where to write the PNG.
         size: viewport (width, height) in pixels.
         ready_text: wait until the page's text contains this (e.g. a GUI label).
-        timeout: seconds for the whole capture.
+        timeout: seconds for opening the page, and again for each capture.
         poll: seconds between captures while waiting for two identical frames.
 
     Raises:
         BrowserError: no chromium, or the page was not ready or never settled in time.
     """
-    chromium = find_chromium()
-    if chromium is None:
-        raise BrowserError("chromium is not installed (Debian: apt-get install chromium)")
-    out_png = Path(out_png)
-    deadline = time.monotonic() + timeout
-    profile = Path(tempfile.mkdtemp(prefix="msgbench-chromium-"))
-    proc = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--window-size={size[0]},{size[1]}",
-                             f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0", "about:blank"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    page = None
-    try:
-        page = _Page(_page_target(_devtools_port(profile, proc, deadline), deadline))
-        page.call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1,
-                  mobile=False)
-        page.call("Page.navigate", url=url)
-        text = ""
-        while ready_text is not None and ready_text not in text:
-            if time.monotonic() > deadline:
-                raise BrowserError(f"{url}: {ready_text!r} did not appear on the page in {timeout:.0f} s")
-            time.sleep(poll)
-            res = page.call("Runtime.evaluate", expression="document.body ? document.body.innerText : ''")
-            text = res.get("result", {}).get("value", "")
+
+    def __init__(self, url: str, *, size: tuple[int, int] = (1280, 800), ready_text: str | None = None,
+                 timeout: float = 60.0, poll: float = 0.5):
+        self.url, self.size, self.ready_text, self.timeout, self.poll = url, size, ready_text, timeout, poll
+        self.proc = self.page = self.profile = None
+
+    def __enter__(self) -> BrowserSession:
+        chromium = find_chromium()
+        if chromium is None:
+            raise BrowserError("chromium is not installed (Debian: apt-get install chromium)")
+        deadline = time.monotonic() + self.timeout
+        self.profile = Path(tempfile.mkdtemp(prefix="msgbench-chromium-"))
+        w, h = self.size
+        self.proc = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--window-size={w},{h}",
+                                      f"--user-data-dir={self.profile}", "--remote-debugging-address=127.0.0.1",
+                                      "--remote-debugging-port=0", "about:blank"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            self.page = _Page(_page_target(_devtools_port(self.profile, self.proc, deadline), deadline))
+            self.page.call("Emulation.setDeviceMetricsOverride", width=w, height=h, deviceScaleFactor=1,
+                           mobile=False)
+            self.page.call("Page.navigate", url=self.url)
+            text = ""
+            while self.ready_text is not None and self.ready_text not in text:
+                if time.monotonic() > deadline:
+                    raise BrowserError(f"{self.url}: {self.ready_text!r} did not appear on the page in "
+                                       f"{self.timeout:.0f} s")
+                time.sleep(self.poll)
+                res = self.page.call("Runtime.evaluate", expression="document.body ? document.body.innerText : ''")
+                text = res.get("result", {}).get("value", "")
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def capture(self, out_png: Path) -> Path:
+        """Save a PNG of the page once two captures in a row are identical."""
+        deadline = time.monotonic() + self.timeout
         last = None
         while True:
-            png = page.call("Page.captureScreenshot", format="png")["data"]
+            png = self.page.call("Page.captureScreenshot", format="png")["data"]
             if png == last:
                 break
             if time.monotonic() > deadline:
-                raise BrowserError(f"{url}: the page did not settle in {timeout:.0f} s")
+                raise BrowserError(f"{self.url}: the page did not settle in {self.timeout:.0f} s")
             last = png
-            time.sleep(poll)
+            time.sleep(self.poll)
+        out_png = Path(out_png)
         out_png.parent.mkdir(parents=True, exist_ok=True)
         out_png.write_bytes(base64.b64decode(png))
         return out_png
-    finally:
-        if page is not None:
-            page.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        shutil.rmtree(profile, ignore_errors=True)
+
+    def __exit__(self, *exc) -> None:
+        if self.page is not None:
+            self.page.close()
+            self.page = None
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc = None
+        if self.profile is not None:
+            shutil.rmtree(self.profile, ignore_errors=True)
+            self.profile = None
+
+
+def screenshot(url: str, out_png: Path, *, size: tuple[int, int] = (1280, 800), ready_text: str | None = None,
+               timeout: float = 60.0, poll: float = 0.5) -> Path:
+    """Load ``url`` in headless chromium and save a PNG of it once it has settled (the
+    arguments are :class:`BrowserSession`'s)."""
+    with BrowserSession(url, size=size, ready_text=ready_text, timeout=timeout, poll=poll) as page:
+        return page.capture(out_png)

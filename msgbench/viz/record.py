@@ -21,6 +21,11 @@ Entities (``<skill>/<label>`` names a stream, e.g. ``grasp/EE``):
   gripper (the mean weight of the group's dimensions; the streams of a call sum to 1).
 - ``progress/predicted``, ``skill``, ``gripper``: Scalars per step; ``success``: Scalars
   at the last step; ``summary``: a static text document.
+- ``world/scene/<body>`` (when the episode recorded its scene): a static Mesh3D in the
+  body's frame (``world/scene/panda/panda_link3``, ``world/scene/cube``,
+  ``world/scene/table-workspace``, ...) and its Transform3D at every step (static for
+  a body that never moves). The viewer's scene nodes have the same names.
+- ``camera`` (with camera images): an EncodedImage (JPEG) at every step.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from msgbench.viz.style import COMPOSED_COLOR, TRAJECTORY_COLOR, stream_color
 from msgbench.viz.trace import GROUPS, EpisodeTrace, trace_path
 
 APP_ID = "msgbench"
+CAMERA_JPEG_QUALITY = 85
 
 
 def record_episode(episode, spec, path: Path, *, stream_labels: Sequence[Sequence[str]] | None = None,
@@ -73,9 +79,10 @@ def write_rrd(trace: EpisodeTrace, path: Path) -> Path:
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.rrd")
     rec = rr.RecordingStream(APP_ID, recording_id=f"{trace.meta['task']}-{trace.meta['seed']}-{path.stem}")
     rec.set_log_time_enabled(False)  # byte-stable files: no wall-clock timeline
-    rec.save(tmp, default_blueprint=blueprint())
+    rec.save(tmp, default_blueprint=blueprint(camera=trace.camera is not None))
     try:
         _log_static(rec, trace)
+        _log_scene(rec, trace)
         _log_steps(rec, trace)
         _log_calls(rec, trace)
         rec.flush()
@@ -85,18 +92,49 @@ def write_rrd(trace: EpisodeTrace, path: Path) -> Path:
     return path
 
 
-def blueprint():
-    """The default layout: the 3D scene beside weight, progress and skill time series."""
+def blueprint(camera: bool = False):
+    """The default layout: the 3D scene (above the camera image, if any) beside weight,
+    progress and skill time series."""
     import rerun.blueprint as rrb
 
     series = [rrb.TimeSeriesView(origin=f"weights/{g}", name=f"{g} weights") for g in GROUPS]
     series.append(rrb.TimeSeriesView(origin="/", contents=["progress/**", "skill", "success"],
                                      name="progress, skill, success"))
+    scene = rrb.Spatial3DView(origin="world", name="scene")
+    if camera:
+        scene = rrb.Vertical(scene, rrb.Spatial2DView(origin="camera", name="camera"), row_shares=[2, 1])
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="scene"), rrb.Vertical(*series),
-                       column_shares=[3, 2]),
+        rrb.Horizontal(scene, rrb.Vertical(*series), column_shares=[3, 2]),
         rrb.TimePanel(timeline="step"),
     )
+
+
+def _rgba8(color) -> list[int]:
+    return [int(round(255 * float(c))) for c in np.clip(color, 0.0, 1.0)]
+
+
+def _log_scene(rec, trace: EpisodeTrace) -> None:
+    """Each body's mesh once (static) and, for a body that never moves, its pose (static)."""
+    import rerun as rr
+
+    for name, mesh in (trace.scene_meshes or {}).items():
+        entity = ["world", "scene", *name.split("/")]
+        rec.log(entity, rr.Mesh3D(vertex_positions=mesh["vertices"], triangle_indices=mesh["faces"],
+                                  albedo_factor=_rgba8(mesh["color"])), static=True)
+        poses = trace.scene_poses[name]
+        if np.ptp(poses, axis=0).max() < 1e-7:
+            rec.log(entity, _transform(rr, poses[0]), static=True)
+
+
+def _jpeg(image: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="JPEG",
+                                                                      quality=CAMERA_JPEG_QUALITY)
+    return buf.getvalue()
 
 
 def _set_time(rec, step: int, chunk: int, progress: float) -> None:
@@ -132,9 +170,15 @@ def _log_steps(rec, trace: EpisodeTrace) -> None:
     import rerun as rr
 
     S = trace.steps
+    moving = [(["world", "scene", *n.split("/")], p) for n, p in (trace.scene_poses or {}).items()
+              if np.ptp(p, axis=0).max() >= 1e-7]
     for i in range(S + 1):
         _set_time(rec, i, trace.call_at(i), trace.task_progress(i))
         rec.log("world/ee", _transform(rr, trace.trajectory[i]), rr.TransformAxes3D(0.05))
+        for entity, poses in moving:
+            rec.log(entity, _transform(rr, poses[i]))
+        if trace.camera is not None:
+            rec.log("camera", rr.EncodedImage(contents=_jpeg(trace.camera[i]), media_type="image/jpeg"))
         for name, poses in trace.objects.items():
             rec.log(["world", "objects", name], _transform(rr, poses[i]), rr.TransformAxes3D(0.04))
         rec.log("world/trajectory", rr.LineStrips3D([trace.trajectory[: i + 1, :3]], colors=[TRAJECTORY_COLOR],

@@ -17,6 +17,20 @@ metres); NaN marks what a call did not have (fewer streams, no particles):
   world sample; ``particles`` (C, F, K, T, 7) or None.
 - ``meta``: task, seed, success, steps, wall_time, skill_timeouts, skill names, stream
   labels per skill, and the caller's own keys (composer, weighting, ...).
+
+Optional, when the rollout recorded them (``RolloutConfig(record_scene=True)``,
+``record_camera=True``):
+
+- ``scene_meshes``: body name (``panda/panda_link3``, ``cube``, ``table-workspace``, ...)
+  -> {"vertices" (V, 3) float32 in the body's frame, "faces" (F, 3) int32, "color" (4,)
+  float32 rgba}, once per episode (see :mod:`msgbench.tasks.scene_meshes`).
+- ``scene_poses``: body name -> (S+1, 7) world poses (stored as float32).
+- ``camera``: (S+1, H, W, 3) uint8 images.
+
+On disk the meshes are packed: ``scene_vertices`` (sum V, 3), ``scene_faces`` (sum F, 3)
+(indices within each body), ``scene_counts`` (N, 2) vertices and faces per body,
+``scene_colors`` (N, 4), ``scene_pose_array`` (N, S+1, 7), with the body names in
+``meta["scene_bodies"]``.
 """
 
 from __future__ import annotations
@@ -65,6 +79,9 @@ class EpisodeTrace:
     weights: np.ndarray
     stream_samples: np.ndarray
     particles: np.ndarray | None = None
+    scene_meshes: dict[str, dict[str, np.ndarray]] | None = None
+    scene_poses: dict[str, np.ndarray] | None = None
+    camera: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -110,6 +127,11 @@ class EpisodeTrace:
         if self.particles is not None:
             arrays["particles"] = self.particles
         meta = dict(self.meta, trace_version=TRACE_VERSION, objects=list(self.objects))
+        if self.scene_meshes:
+            arrays.update(_pack_scene(self.scene_meshes, self.scene_poses, self.steps))
+            meta["scene_bodies"] = list(self.scene_meshes)
+        if self.camera is not None:
+            arrays["camera"] = np.asarray(self.camera, dtype=np.uint8)
         tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
         np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
         os.replace(tmp, path)
@@ -128,7 +150,10 @@ class EpisodeTrace:
                                  f"version {TRACE_VERSION}; record the episode again")
             objects = {n: f[f"object.{n}"] for n in meta["objects"]}
             particles = f["particles"] if "particles" in f.files else None
-            return cls(meta=meta, objects=objects, particles=particles, **{k: f[k] for k in _ARRAYS})
+            meshes, poses = _unpack_scene(f, meta.get("scene_bodies") or [])
+            camera = f["camera"] if "camera" in f.files else None
+            return cls(meta=meta, objects=objects, particles=particles, scene_meshes=meshes, scene_poses=poses,
+                       camera=camera, **{k: f[k] for k in _ARRAYS})
 
     # ------------------------------------------------------------ building
     @classmethod
@@ -190,11 +215,50 @@ class EpisodeTrace:
                 "streams": _labels(spec, stream_labels, F_call, call_skill)}
         info.update(meta or {})
         objects = {n: _np(p) for n, p in (episode.objects or {}).items()}
+        meshes, poses = getattr(episode, "scene_meshes", None), getattr(episode, "scene_poses", None)
+        if meshes:
+            meshes = {n: {"vertices": np.asarray(m["vertices"], np.float32), "faces": np.asarray(m["faces"], np.int32),
+                          "color": np.asarray(m["color"], np.float32)} for n, m in meshes.items()}
+            poses = {n: _np(poses[n]).reshape(S + 1, 7) for n in meshes}
+        else:
+            meshes, poses = None, None
+        frames = getattr(episode, "camera", None)
+        camera = np.stack([np.asarray(im, dtype=np.uint8) for im in frames]) if frames else None
+        if camera is not None and len(camera) != S + 1:
+            raise ValueError(f"episode has {len(camera)} camera images for {S} steps (expected one after the "
+                             "reset and one after every step)")
         return cls(meta=info, trajectory=_np(episode.trajectory), gripper=_np(episode.gripper).reshape(S),
                    skill=skill, step_progress=step_progress, objects=objects, calls=calls,
                    call_skill=call_skill, n_exec=n_exec, composed=composed, composed_gripper=composed_grip,
                    progress=progress, n_streams=F_call, weights=weights, stream_samples=samples,
-                   particles=particles)
+                   particles=particles, scene_meshes=meshes, scene_poses=poses, camera=camera)
+
+
+def _pack_scene(meshes: Mapping[str, Mapping[str, np.ndarray]], poses: Mapping[str, np.ndarray] | None,
+                steps: int) -> dict[str, np.ndarray]:
+    names = list(meshes)
+    return {
+        "scene_vertices": np.concatenate([np.asarray(meshes[n]["vertices"], np.float32) for n in names]),
+        "scene_faces": np.concatenate([np.asarray(meshes[n]["faces"], np.int32) for n in names]),
+        "scene_counts": np.array([[len(meshes[n]["vertices"]), len(meshes[n]["faces"])] for n in names], np.int64),
+        "scene_colors": np.stack([np.asarray(meshes[n]["color"], np.float32) for n in names]),
+        "scene_pose_array": np.stack([np.asarray(poses[n], np.float32) for n in names]) if poses
+        else np.zeros((len(names), steps + 1, 7), np.float32),
+    }
+
+
+def _unpack_scene(f, names: Sequence[str]):
+    if not names or "scene_vertices" not in f.files:
+        return None, None
+    vertices, faces, counts = f["scene_vertices"], f["scene_faces"], f["scene_counts"]
+    colors, poses = f["scene_colors"], f["scene_pose_array"].astype(np.float64)
+    v_end, f_end = np.cumsum(counts[:, 0]), np.cumsum(counts[:, 1])
+    meshes, out_poses = {}, {}
+    for i, name in enumerate(names):
+        meshes[name] = {"vertices": vertices[v_end[i] - counts[i, 0]: v_end[i]],
+                        "faces": faces[f_end[i] - counts[i, 1]: f_end[i]], "color": colors[i]}
+        out_poses[name] = poses[i]
+    return meshes, out_poses
 
 
 def _row0(diag: Mapping[str, Any]) -> dict[str, np.ndarray]:

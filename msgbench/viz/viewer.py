@@ -10,7 +10,9 @@ exponential · seed 10000 · success``), and an outcome filter lists only the su
 the failures.
 
 Scene nodes (``<skill>/<label>`` names a stream, as in the recordings):
-``/world/ee``, ``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed
+``/world/scene/<body>`` (when the episode recorded its scene: each robot link, the table,
+the ground and the task's objects as meshes in their own colours, e.g.
+``/world/scene/panda/panda_link3``, ``/world/scene/cube``), ``/world/ee``, ``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed
 path), ``/world/chunk/composed`` (the current call's chunk),
 ``/world/chunk/streams/<skill>/<label>`` (each stream's own sample) and
 ``/world/chunk/particles/<skill>/<label>`` (its particles). Moving the slider to step i
@@ -112,7 +114,13 @@ class Viewer:
         self.slider.on_update(lambda _: self.set_step(int(self.slider.value)))
         for box in (self.show_particles, self.show_composed):
             box.on_update(lambda _: self.set_step(int(self.slider.value)))
-        self.server.scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
+        # no environment map (its image would be fetched from the network); plain lights
+        self.server.scene.configure_environment_map(None)
+        self.server.scene.configure_default_lights(True, cast_shadow=False)
+        self.server.scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
+                                               intensity=1.2, wxyz=(0.7071068, 0.7071068, 0.0, 0.0))  # sky along +z
+        self._grid = None
+        self.camera_image = None
         self.select(0)
 
     # ---------------------------------------------------------------- episode
@@ -165,11 +173,24 @@ class Viewer:
 
     def _build_scene(self, trace: EpisodeTrace) -> None:
         scene = self.server.scene
+        if not trace.scene_meshes and self._grid is None:  # a grid stands in for a scene not recorded
+            self._grid = scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
+        elif trace.scene_meshes and self._grid is not None:
+            self._grid.remove()
+            self._grid = None
+        for body, mesh in (trace.scene_meshes or {}).items():
+            name = f"/world/scene/{body}"
+            rgba = np.clip(np.asarray(mesh["color"], dtype=np.float64), 0.0, 1.0)
+            pose = trace.scene_poses[body][0]
+            self.nodes[name] = scene.add_mesh_simple(
+                name, np.asarray(mesh["vertices"], np.float32), np.asarray(mesh["faces"], np.uint32),
+                color=tuple(int(round(255 * c)) for c in rgba[:3]), opacity=None if rgba[3] >= 1 else float(rgba[3]),
+                flat_shading=True, side="double", position=pose[:3], wxyz=pose[3:7])
         self.nodes["/world/ee"] = scene.add_frame("/world/ee", axes_length=0.06, axes_radius=0.004)
         for name in trace.objects:
             self.nodes[f"/world/objects/{name}"] = scene.add_frame(f"/world/objects/{name}", axes_length=0.05,
                                                                    axes_radius=0.003)
-        for node in list(self.nodes):  # a name tag that moves with each frame
+        for node in [n for n in self.nodes if not n.startswith("/world/scene/")]:  # a tag that moves with each frame
             self.nodes[f"{node}/label"] = scene.add_label(f"{node}/label", node.rsplit("/", 1)[-1],
                                                           font_screen_scale=0.8)
         self.nodes["/world/trajectory"] = scene.add_line_segments(
@@ -189,9 +210,10 @@ class Viewer:
                     pts = np.repeat(trace.trajectory[:1, :3], trace.particles.shape[2] * T, 0)
                     self.nodes[name] = scene.add_point_cloud(name, pts.astype(np.float32), stream_color(f),
                                                              point_size=0.006, point_shape="circle", visible=False)
-        lo = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]]).min(0)
-        hi = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]]).max(0)
-        centre, size = (lo + hi) / 2, max(float(np.max(hi - lo)), 0.2)
+        seen = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]])
+        lo, hi = seen.min(0), seen.max(0)
+        # with the robot drawn, step back far enough to see the arm around the workspace
+        centre, size = (lo + hi) / 2, max(float(np.max(hi - lo)), 0.45 if trace.scene_meshes else 0.2)
         self.server.initial_camera.look_at = tuple(centre)
         self.server.initial_camera.position = tuple(centre + size * np.array([1.2, -1.2, 0.9]))
 
@@ -199,6 +221,10 @@ class Viewer:
         from viser import uplot
 
         gui = self.server.gui
+        self.camera_image = None
+        if trace.camera is not None:
+            self.camera_image = gui.add_image(trace.camera[0], label="camera", format="jpeg")
+            self._gui_episode.append(self.camera_image)
         with self._streams_folder:
             for k, skill in enumerate(trace.skill_names):
                 for f, label in enumerate(trace.labels(k)):
@@ -232,6 +258,11 @@ class Viewer:
             for name, poses in trace.objects.items():
                 node = self.nodes[f"/world/objects/{name}"]
                 node.position, node.wxyz = poses[i, :3], poses[i, 3:7]
+            for body, poses in (trace.scene_poses or {}).items():
+                node = self.nodes[f"/world/scene/{body}"]
+                node.position, node.wxyz = poses[i, :3], poses[i, 3:7]
+            if self.camera_image is not None:
+                self.camera_image.image = trace.camera[i]
             if not len(trace.calls):
                 return
             c = trace.call_at(i)
