@@ -429,7 +429,8 @@ def test_camera_images_are_traced_recorded_and_shown(recorded):
     assert len(ep.camera) == ep.steps + 1 == CAMERA_STEPS + 1
     trace = EpisodeTrace.load(path)
     assert trace.camera.shape == (ep.steps + 1, CAMERA_SIZE, CAMERA_SIZE, 3) and trace.camera.dtype == np.uint8
-    assert np.array_equal(trace.camera[-1], ep.camera[-1]) and trace.camera[0].std() > 10  # a scene, not a blank
+    jpeg_error = np.abs(trace.camera[-1].astype(int) - ep.camera[-1]).mean()
+    assert jpeg_error < 8 and trace.camera[0].std() > 10  # stored as JPEG (quality 85); a scene, not a blank
     red = (trace.camera[0, ..., 0] > 150) & (trace.camera[0, ..., 1:].max(-1) < 80)
     assert red.sum() > 5  # the red cube is in view
     data = _read_rrd(path)

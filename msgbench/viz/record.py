@@ -42,7 +42,6 @@ from msgbench.viz.style import COMPOSED_COLOR, TRAJECTORY_COLOR, stream_color
 from msgbench.viz.trace import GROUPS, EpisodeTrace, trace_path
 
 APP_ID = "msgbench"
-CAMERA_JPEG_QUALITY = 85
 
 
 def record_episode(episode, spec, path: Path, *, stream_labels: Sequence[Sequence[str]] | None = None,
@@ -126,17 +125,6 @@ def _log_scene(rec, trace: EpisodeTrace) -> None:
             rec.log(entity, _transform(rr, poses[0]), static=True)
 
 
-def _jpeg(image: np.ndarray) -> bytes:
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="JPEG",
-                                                                      quality=CAMERA_JPEG_QUALITY)
-    return buf.getvalue()
-
-
 def _set_time(rec, step: int, chunk: int, progress: float) -> None:
     rec.set_time("step", sequence=int(step))
     rec.set_time("chunk", sequence=int(chunk))
@@ -172,13 +160,14 @@ def _log_steps(rec, trace: EpisodeTrace) -> None:
     S = trace.steps
     moving = [(["world", "scene", *n.split("/")], p) for n, p in (trace.scene_poses or {}).items()
               if np.ptp(p, axis=0).max() >= 1e-7]
+    jpegs = trace.camera_jpeg()  # the same files as in the trace
     for i in range(S + 1):
         _set_time(rec, i, trace.call_at(i), trace.task_progress(i))
         rec.log("world/ee", _transform(rr, trace.trajectory[i]), rr.TransformAxes3D(0.05))
         for entity, poses in moving:
             rec.log(entity, _transform(rr, poses[i]))
         if trace.camera is not None:
-            rec.log("camera", rr.EncodedImage(contents=_jpeg(trace.camera[i]), media_type="image/jpeg"))
+            rec.log("camera", rr.EncodedImage(contents=jpegs[i], media_type="image/jpeg"))
         for name, poses in trace.objects.items():
             rec.log(["world", "objects", name], _transform(rr, poses[i]), rr.TransformAxes3D(0.04))
         rec.log("world/trajectory", rr.LineStrips3D([trace.trajectory[: i + 1, :3]], colors=[TRAJECTORY_COLOR],

@@ -25,7 +25,8 @@ Optional, when the rollout recorded them (``RolloutConfig(record_scene=True)``,
   -> {"vertices" (V, 3) float32 in the body's frame, "faces" (F, 3) int32, "color" (4,)
   float32 rgba}, once per episode (see :mod:`msgbench.tasks.scene_meshes`).
 - ``scene_poses``: body name -> (S+1, 7) world poses (stored as float32).
-- ``camera``: (S+1, H, W, 3) uint8 images.
+- ``camera``: (S+1, H, W, 3) uint8 images (stored as JPEG files: ``camera_jpeg``, the
+  bytes, and ``camera_offsets`` (S+2,), where each file starts and ends).
 
 On disk the meshes are packed: ``scene_vertices`` (sum V, 3), ``scene_faces`` (sum F, 3)
 (indices within each body), ``scene_counts`` (N, 2) vertices and faces per body,
@@ -45,6 +46,7 @@ from typing import Any
 import numpy as np
 
 TRACE_VERSION = 1
+CAMERA_JPEG_QUALITY = 85
 TRACE_SUFFIX = ".npz"
 GROUPS = ("position", "rotation", "gripper")
 _GROUP_DIMS = (slice(0, 3), slice(3, 6), slice(6, 7))
@@ -130,8 +132,10 @@ class EpisodeTrace:
         if self.scene_meshes:
             arrays.update(_pack_scene(self.scene_meshes, self.scene_poses, self.steps))
             meta["scene_bodies"] = list(self.scene_meshes)
-        if self.camera is not None:
-            arrays["camera"] = np.asarray(self.camera, dtype=np.uint8)
+        if self.camera is not None:  # JPEG per image: a tenth of the deflated pixels
+            frames = self.camera_jpeg()
+            arrays["camera_jpeg"] = np.frombuffer(b"".join(frames), dtype=np.uint8)
+            arrays["camera_offsets"] = np.cumsum([0, *map(len, frames)]).astype(np.int64)
         tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
         np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
         os.replace(tmp, path)
@@ -151,9 +155,17 @@ class EpisodeTrace:
             objects = {n: f[f"object.{n}"] for n in meta["objects"]}
             particles = f["particles"] if "particles" in f.files else None
             meshes, poses = _unpack_scene(f, meta.get("scene_bodies") or [])
-            camera = f["camera"] if "camera" in f.files else None
+            camera = _decode_camera(f["camera_jpeg"], f["camera_offsets"]) if "camera_jpeg" in f.files else None
             return cls(meta=meta, objects=objects, particles=particles, scene_meshes=meshes, scene_poses=poses,
                        camera=camera, **{k: f[k] for k in _ARRAYS})
+
+    def camera_jpeg(self) -> list[bytes]:
+        """The camera images as JPEG files (quality ``CAMERA_JPEG_QUALITY``), encoded once."""
+        if self.camera is None:
+            return []
+        if getattr(self, "_jpeg", None) is None or len(self._jpeg) != len(self.camera):
+            self._jpeg = [_encode_jpeg(im) for im in self.camera]
+        return self._jpeg
 
     # ------------------------------------------------------------ building
     @classmethod
@@ -232,6 +244,26 @@ class EpisodeTrace:
                    call_skill=call_skill, n_exec=n_exec, composed=composed, composed_gripper=composed_grip,
                    progress=progress, n_streams=F_call, weights=weights, stream_samples=samples,
                    particles=particles, scene_meshes=meshes, scene_poses=poses, camera=camera)
+
+
+def _encode_jpeg(image: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="JPEG", quality=CAMERA_JPEG_QUALITY)
+    return buf.getvalue()
+
+
+def _decode_camera(data: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    raw = data.tobytes()
+    return np.stack([np.asarray(Image.open(io.BytesIO(raw[a:b])).convert("RGB"))
+                     for a, b in zip(offsets[:-1], offsets[1:])])
 
 
 def _pack_scene(meshes: Mapping[str, Mapping[str, np.ndarray]], poses: Mapping[str, np.ndarray] | None,
