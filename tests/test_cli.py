@@ -70,6 +70,7 @@ def test_plain_progress_lines():
         p.describe({"streams": 2})
         assert lines[-1].startswith("[    90 s] running: demos 1/1, streams 0/2 (2 running), cells 1/4")
         p.advance("streams")
+        assert "streams 1/2 (1 running)" in lines[-1]  # one of the two running finished
         p.fail("streams")
         assert "streams 2/2 (1 failed)" in lines[-1] and "1 failed; ETA" in lines[-1]
         for _ in range(3):

@@ -63,12 +63,17 @@ class PlainProgress:
         self.running = {}
         self.emit("stopped" if exc[0] is not None else "finished")
 
-    def advance(self, kind: str) -> None:
+    def _finished(self, kind: str) -> None:
         self.done[kind] += 1
+        if self.running.get(kind):
+            self.running[kind] -= 1  # until the driver's next describe
+
+    def advance(self, kind: str) -> None:
+        self._finished(kind)
         self.emit(f"{kind} {self.done[kind]}/{self.totals[kind]}")
 
     def fail(self, kind: str) -> None:
-        self.done[kind] += 1
+        self._finished(kind)
         self.failed[kind] += 1
         self.emit(f"{kind} {self.done[kind]}/{self.totals[kind]} (1 failed)")
 
