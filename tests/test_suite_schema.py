@@ -205,3 +205,11 @@ def test_dino_weights_is_a_perception_option_that_only_keypoint_cells_key_on(tmp
     assert [c for c in named if c.method.frames == "dino"][0].perception["dino_weights"] == "/models/dinov2-small"
     changed = {c.key for c in named} ^ {c.key for c in cells}
     assert len(changed) == 2 * len(dino)  # the dino cells, and no others
+
+
+def test_trace_camera_is_a_trace_option_outside_the_keys(tmp_path):
+    plain = _one(GOOD, tmp_path)
+    camera = _one(GOOD + "traces: {episodes: 1, camera: true}\n", tmp_path)
+    assert [c.key for c in camera] == [c.key for c in plain]  # traces change no result
+    assert all(c.trace_camera and c.trace_episodes == 1 for c in camera)
+    assert not any(c.trace_camera for c in plain)

@@ -189,7 +189,14 @@ def _visuals(env) -> dict[str, tuple[np.ndarray | None, list]]:
     if spec is None:
         return {}
     kwargs = {k: v for k, v in (spec.kwargs or {}).items() if _jsonable(v)}
-    return _twin_visuals(spec.id, json.dumps(kwargs, sort_keys=True))
+    try:
+        return _twin_visuals(spec.id, json.dumps(kwargs, sort_keys=True))
+    except Exception as err:  # colours are not worth an episode: grey bodies, and say why
+        import warnings
+
+        warnings.warn(f"scene colours: the render-capable twin of {spec.id} failed ({err!r}); bodies are "
+                      "drawn grey and visual-only markers are left out", RuntimeWarning, stacklevel=2)
+        return {}
 
 
 def _jsonable(v) -> bool:
