@@ -12,11 +12,13 @@ the failures.
 Scene nodes (``<skill>/<label>`` names a stream, as in the recordings):
 ``/world/scene/<body>`` (when the episode recorded its scene: each robot link, the table,
 the ground and the task's objects as meshes in their own colours, e.g.
-``/world/scene/panda/panda_link3``, ``/world/scene/cube``), ``/world/ee``, ``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed
-path), ``/world/chunk/composed`` (the current call's chunk),
+``/world/scene/panda/panda_link3``, ``/world/scene/cube``), ``/world/ee``,
+``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed path),
+``/world/chunk/composed`` (the current call's chunk),
 ``/world/chunk/streams/<skill>/<label>`` (each stream's own sample) and
 ``/world/chunk/particles/<skill>/<label>`` (its particles). Moving the slider to step i
-puts the frames at their step-i poses and shows the chunk of the call executed at i.
+puts the frames and the scene's bodies at their step-i poses and shows the chunk of the
+call executed at i. A traced camera image shows in the panel.
 """
 
 from __future__ import annotations
@@ -154,6 +156,8 @@ class Viewer:
     def select(self, index: int) -> None:
         """Show episode ``index`` of :attr:`episodes`, at step 0."""
         with self._lock:
+            if self._labels[index] not in self.picker.options:  # the outcome filter hides it
+                self.outcome.value = "all"
             self.trace = trace = EpisodeTrace.load(self.episodes[index])
             for name, node in self.nodes.items():
                 if name.rsplit("/", 1)[0] not in self.nodes:  # removing a node removes its children
