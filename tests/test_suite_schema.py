@@ -194,3 +194,22 @@ def test_variations_and_keypoint_frames_make_their_own_cells(tmp_path):
     assert sift[0].method.label() == "object_frame+frames=sift"
     assert {s.id for c in sift for k in c.streams for s in k} <= {s.id for c in cells if c.method.frames == "sim"
                                                                   for k in c.streams for s in k}
+
+
+def test_dino_weights_is_a_perception_option_that_only_keypoint_cells_key_on(tmp_path):
+    text = GOOD + "  - {baseline: object_frame, frames: dino}\n"
+    cells = _one(text, tmp_path)
+    dino = [c for c in cells if c.method.frames == "dino"]
+    assert "dino_weights" not in dino[0].perception  # unset: the keys it came after hold
+    named = _one(text + "perception: {dino_weights: /models/dinov2-small}\n", tmp_path)
+    assert [c for c in named if c.method.frames == "dino"][0].perception["dino_weights"] == "/models/dinov2-small"
+    changed = {c.key for c in named} ^ {c.key for c in cells}
+    assert len(changed) == 2 * len(dino)  # the dino cells, and no others
+
+
+def test_trace_camera_is_a_trace_option_outside_the_keys(tmp_path):
+    plain = _one(GOOD, tmp_path)
+    camera = _one(GOOD + "traces: {episodes: 1, camera: true}\n", tmp_path)
+    assert [c.key for c in camera] == [c.key for c in plain]  # traces change no result
+    assert all(c.trace_camera and c.trace_episodes == 1 for c in camera)
+    assert not any(c.trace_camera for c in plain)

@@ -116,7 +116,7 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files | None:
     with tempfile.TemporaryDirectory(prefix="msgbench-trace-") as root:
         record_episode(episode, spec, Path(root) / name, stream_labels=labels,
                        meta=dict(cell=cell.key, method=cell.method.label(), task=spec.name,
-                                 seed=cell.seed, demos=cell.n_demos))
+                                 train_seed=cell.seed, demos=cell.n_demos, variation=cell.variation))
         return pack_folder(Path(root))
 
 
@@ -149,16 +149,24 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
         source, env_kwargs, variation = keypoint_source(cell, spec, demos)
     seeds = list(cell.eval_seeds)
     size = batch_size(ev.get("batch"), len(seeds), camera=source is not None)
+    camera = bool(cell.trace_camera) and cell.trace_episodes > 0
     cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                        max_steps=ev["max_steps"], record_objects=True, record_chunks=True)
-    rows, traces, envs, timing = [], {}, None, LoopTiming()
+                        max_steps=ev["max_steps"], record_objects=True, record_chunks=True, record_scene=True,
+                        record_camera=camera)  # for the traced episodes only (``record=``)
+    rows, traces, envs, rendered, timing = [], {}, None, False, LoopTiming()
     try:
-        for start in range(0, len(seeds), size):
-            batch = seeds[start:start + size]
-            if envs is None or envs.num_envs != len(batch):  # the envs are reused by the next batch
+        for start, stop, render in _batches(len(seeds), size, cell.trace_episodes if camera else 0):
+            batch = seeds[start:stop]
+            if envs is None or envs.num_envs != len(batch) or render != rendered:  # else reused
                 if envs is not None:
                     envs.close()
-                envs = make_envs(spec, len(batch), variation=variation or None, **env_kwargs)
+                kwargs = dict(env_kwargs)
+                if render:  # a render backend for the traced episodes' camera images
+                    from msgbench.tasks.scene_meshes import camera_env_kwargs
+
+                    kwargs.update(camera_env_kwargs())
+                envs = make_envs(spec, len(batch), render=render, variation=variation or None, **kwargs)
+                rendered = render
             traced = [i for i in range(len(batch)) if start + i < cell.trace_episodes]
             episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced,
                                     timing=timing)
@@ -187,6 +195,16 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
 # the cap bounds a call's rows (B x K) and the diagnostics a batch holds until it ends.
 MAX_BATCH = 64
 MAX_BATCH_CAMERA = 16
+
+
+def _batches(n: int, size: int, rendered: int) -> list[tuple[int, int, bool]]:
+    """(start, stop, render) of each batch of n episodes: the first ``rendered`` (traced
+    with camera images) in their own batch of render-capable envs, the rest ``size`` at a
+    time. Results do not depend on the split."""
+    rendered = min(rendered, n)
+    out = [(0, rendered, True)] if rendered else []
+    out += [(s, min(s + size, n), False) for s in range(rendered, n, size)]
+    return out
 
 
 def batch_size(asked: int | None, episodes: int, *, camera: bool = False) -> int:
@@ -248,8 +266,10 @@ def keypoint_source(cell: Cell, spec, demos):
 
     p = cell.perception
     camera = CameraConfig()
+    backbone = {"weights": p["dino_weights"]} if cell.method.frames == "dino" and p.get("dino_weights") else None
     inner = KeypointFrameSource.from_demo(spec, demos.demos[0], cell.method.frames, camera=camera,
-                                          variation=dict(p["reference"]), min_confidence=p["min_confidence"])
+                                          variation=dict(p["reference"]), min_confidence=p["min_confidence"],
+                                          backbone_options=backbone)
     return MeasuredSource(inner, p["symmetry"]), camera.env_kwargs(), dict(cell.variation_options)
 
 

@@ -107,6 +107,7 @@ class Cell:
     variation: str = "default"
     variation_options: dict[str, Any] = dataclasses.field(default_factory=dict)
     perception: dict[str, Any] = dataclasses.field(default_factory=dict)
+    trace_camera: bool = False  # traced episodes record camera images (not part of the key)
 
     @cached_property
     def key(self) -> str:
@@ -184,8 +185,10 @@ def make_plan(suite: Suite) -> Plan:
                             job = StreamJob(dj, c, cfg, train, suite.train.epochs)
                             jobs.append(stream_jobs.setdefault(job.id, job))
                         skills.append(tuple(jobs))
+                    # exclude_none: an unset option (dino_weights) keeps the keys it came after
                     for vname, voptions in suite.variations.items():
                         cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
                                           eval_opts, suite.traces.episodes, vname, dict(voptions),
-                                          suite.perception.model_dump()))
+                                          suite.perception.model_dump(exclude_none=True),
+                                          suite.traces.camera))
     return Plan(suite, cells, demo_jobs, stream_jobs)

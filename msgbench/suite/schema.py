@@ -143,9 +143,11 @@ class EvalOptions(Strict):
 
 
 class TraceOptions(Strict):
-    """Rerun recordings of the first ``episodes`` episodes of each cell (0: none)."""
+    """Rerun recordings of the first ``episodes`` episodes of each cell (0: none); with
+    ``camera``, a camera image at every step of those episodes too."""
 
     episodes: int = Field(0, ge=0)
+    camera: bool = False
 
 
 class PerceptionOptions(Strict):
@@ -155,6 +157,8 @@ class PerceptionOptions(Strict):
     reference: dict[str, Any] = Field(default_factory=lambda: {"textured": True})
     min_confidence: float = Field(0.5, ge=0, le=1)
     symmetry: str = "C1"
+    dino_weights: str | None = Field(None, description="DINOv2 weights: a model folder or checkpoint file "
+                                     "(default: $MSGBENCH_DINO_WEIGHTS, then the cache's weights/dinov2-small)")
 
 
 class RunOptions(Strict):

@@ -180,7 +180,7 @@ class _Record:
         if self.scene:
             from msgbench.tasks.scene_meshes import scene_poses
 
-            for name, pose in scene_poses(self.env).items():
+            for name, pose in scene_poses(self.env, list(self.meshes)).items():
                 self.poses.setdefault(name, []).append(torch.as_tensor(pose, dtype=DTYPE))
         if self.cam:
             from msgbench.tasks.scene_meshes import camera_image

@@ -4,14 +4,21 @@ per-stream toggles and a weights plot. It reads episode traces (``.npz``), never
     serve(path, host="127.0.0.1", port=None) -> Viewer   # .url, .stop()
 
 ``path`` is one episode (its ``.npz`` or ``.rrd``), a cell folder, or a suite's results
-folder (searched recursively). ``msgbench view PATH`` serves it until Ctrl-C.
+folder (searched recursively). ``msgbench view PATH`` serves it until Ctrl-C. The picker
+names each episode by task, method, evaluation seed and outcome (``PickCube · msg:flow:
+exponential · seed 10000 · success``), and an outcome filter lists only the successes or
+the failures.
 
 Scene nodes (``<skill>/<label>`` names a stream, as in the recordings):
-``/world/ee``, ``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed
-path), ``/world/chunk/composed`` (the current call's chunk),
+``/world/scene/<body>`` (when the episode recorded its scene: each robot link, the table,
+the ground and the task's objects as meshes in their own colours, e.g.
+``/world/scene/panda/panda_link3``, ``/world/scene/cube``), ``/world/ee``,
+``/world/objects/<name>`` (frames), ``/world/trajectory`` (the executed path),
+``/world/chunk/composed`` (the current call's chunk),
 ``/world/chunk/streams/<skill>/<label>`` (each stream's own sample) and
 ``/world/chunk/particles/<skill>/<label>`` (its particles). Moving the slider to step i
-puts the frames at their step-i poses and shows the chunk of the call executed at i.
+puts the frames and the scene's bodies at their step-i poses and shows the chunk of the
+call executed at i. A traced camera image shows in the panel.
 """
 
 from __future__ import annotations
@@ -31,10 +38,39 @@ def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def _episode_label(path: Path, root: Path, trace_meta: dict) -> str:
-    rel = path.relative_to(root) if path.is_relative_to(root) else Path(path.name)
-    mark = "success" if trace_meta.get("success") else "failure"
-    return f"{rel.with_suffix('')} ({mark})"
+OUTCOMES = ("all", "success", "failure")
+
+
+def _method(meta: dict) -> str:
+    if meta.get("method"):
+        return str(meta["method"])
+    parts = [str(meta[k]) for k in ("composer", "weighting") if meta.get(k)]
+    return ":".join(["msg", *parts]) if parts else "?"
+
+
+def episode_label(meta: dict) -> str:
+    """``task · method · seed S · success|failure`` from a trace's meta."""
+    outcome = "success" if meta.get("success") else "failure"
+    return f"{meta.get('task', '?')} · {_method(meta)} · seed {meta.get('seed', '?')} · {outcome}"
+
+
+def episode_labels(metas: list[dict]) -> list[str]:
+    """One label per episode, unique: where two read the same, the options that tell them
+    apart (demos, training seed, scene) are added, and a number as the last resort."""
+    labels = [episode_label(m) for m in metas]
+    for key, name in (("demos", "demos"), ("train_seed", "train seed"), ("variation", "scene")):
+        for label in {x for x in labels if labels.count(x) > 1}:
+            group = [i for i, x in enumerate(labels) if x == label]
+            if len({str(metas[i].get(key)) for i in group}) > 1:
+                for i in group:
+                    labels[i] = f"{label} · {name} {metas[i].get(key, '?')}"
+    twice = {x for x in labels if labels.count(x) > 1}
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        if label in twice:
+            seen[label] = seen.get(label, 0) + 1
+            labels[i] = f"{label} #{seen[label]}"
+    return labels
 
 
 class Viewer:
@@ -63,10 +99,14 @@ class Viewer:
         self.nodes: dict = {}
         self.toggles: dict = {}
         self._gui_episode: list = []
-        metas = [read_meta(p) for p in self.episodes]
-        self._labels = [_episode_label(p, self._root, m) for p, m in zip(self.episodes, metas)]
+        self.metas = [read_meta(p) for p in self.episodes]
+        self._labels = episode_labels(self.metas)
         gui = self.server.gui
+        n_ok = sum(bool(m.get("success")) for m in self.metas)
+        self.outcome = gui.add_dropdown(f"outcome ({n_ok} of {len(self.metas)} succeeded)", OUTCOMES,
+                                        initial_value="all")
         self.picker = gui.add_dropdown("episode", self._labels, initial_value=self._labels[0])
+        self.outcome.on_update(lambda _: self.filter(self.outcome.value))
         self.slider = gui.add_slider("step", min=0, max=1, step=1, initial_value=0)
         self.show_particles = gui.add_checkbox("particles", True)
         self.show_composed = gui.add_checkbox("composed chunk", True)
@@ -76,13 +116,48 @@ class Viewer:
         self.slider.on_update(lambda _: self.set_step(int(self.slider.value)))
         for box in (self.show_particles, self.show_composed):
             box.on_update(lambda _: self.set_step(int(self.slider.value)))
-        self.server.scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
+        # no environment map (its image would be fetched from the network); plain lights
+        self.server.scene.configure_environment_map(None)
+        self.server.scene.configure_default_lights(True, cast_shadow=False)
+        self.server.scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
+                                               intensity=1.2, wxyz=(0.7071068, 0.7071068, 0.0, 0.0))  # sky along +z
+        self._grid = None
+        self.camera_image = None
         self.select(0)
 
     # ---------------------------------------------------------------- episode
+    def shown(self, outcome: str | None = None) -> list[int]:
+        """Indices of the episodes the picker lists under ``outcome`` (default: the filter's)."""
+        outcome = self.outcome.value if outcome is None else outcome
+        if outcome == "all":
+            return list(range(len(self.episodes)))
+        want = outcome == "success"
+        return [i for i, m in enumerate(self.metas) if bool(m.get("success")) == want]
+
+    def filter(self, outcome: str) -> None:
+        """List only the episodes of ``outcome`` (all, success, failure) in the picker; the
+        shown episode moves to the first of them if it is not one. With none, the picker
+        keeps its list and the info panel says so."""
+        if outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
+        with self._lock:
+            if self.outcome.value != outcome:
+                self.outcome.value = outcome  # calls filter again through the dropdown's callback
+                return
+            keep = self.shown(outcome)
+            if not keep:
+                self.info.content = f"**no {outcome} episodes** among the {len(self.episodes)} here"
+                return
+            self.picker.options = tuple(self._labels[i] for i in keep)
+            current = self._labels.index(self.picker.value) if self.picker.value in self._labels else -1
+            if current not in keep:
+                self.select(keep[0])
+
     def select(self, index: int) -> None:
         """Show episode ``index`` of :attr:`episodes`, at step 0."""
         with self._lock:
+            if self._labels[index] not in self.picker.options:  # the outcome filter hides it
+                self.outcome.value = "all"
             self.trace = trace = EpisodeTrace.load(self.episodes[index])
             for name, node in self.nodes.items():
                 if name.rsplit("/", 1)[0] not in self.nodes:  # removing a node removes its children
@@ -102,11 +177,24 @@ class Viewer:
 
     def _build_scene(self, trace: EpisodeTrace) -> None:
         scene = self.server.scene
+        if not trace.scene_meshes and self._grid is None:  # a grid stands in for a scene not recorded
+            self._grid = scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
+        elif trace.scene_meshes and self._grid is not None:
+            self._grid.remove()
+            self._grid = None
+        for body, mesh in (trace.scene_meshes or {}).items():
+            name = f"/world/scene/{body}"
+            rgba = np.clip(np.asarray(mesh["color"], dtype=np.float64), 0.0, 1.0)
+            pose = trace.scene_poses[body][0]
+            self.nodes[name] = scene.add_mesh_simple(
+                name, np.asarray(mesh["vertices"], np.float32), np.asarray(mesh["faces"], np.uint32),
+                color=tuple(int(round(255 * c)) for c in rgba[:3]), opacity=None if rgba[3] >= 1 else float(rgba[3]),
+                flat_shading=True, side="double", position=pose[:3], wxyz=pose[3:7])
         self.nodes["/world/ee"] = scene.add_frame("/world/ee", axes_length=0.06, axes_radius=0.004)
         for name in trace.objects:
             self.nodes[f"/world/objects/{name}"] = scene.add_frame(f"/world/objects/{name}", axes_length=0.05,
                                                                    axes_radius=0.003)
-        for node in list(self.nodes):  # a name tag that moves with each frame
+        for node in [n for n in self.nodes if not n.startswith("/world/scene/")]:  # a tag that moves with each frame
             self.nodes[f"{node}/label"] = scene.add_label(f"{node}/label", node.rsplit("/", 1)[-1],
                                                           font_screen_scale=0.8)
         self.nodes["/world/trajectory"] = scene.add_line_segments(
@@ -126,9 +214,10 @@ class Viewer:
                     pts = np.repeat(trace.trajectory[:1, :3], trace.particles.shape[2] * T, 0)
                     self.nodes[name] = scene.add_point_cloud(name, pts.astype(np.float32), stream_color(f),
                                                              point_size=0.006, point_shape="circle", visible=False)
-        lo = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]]).min(0)
-        hi = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]]).max(0)
-        centre, size = (lo + hi) / 2, max(float(np.max(hi - lo)), 0.2)
+        seen = np.concatenate([trace.trajectory[:, :3], *[p[:, :3] for p in trace.objects.values()]])
+        lo, hi = seen.min(0), seen.max(0)
+        # with the robot drawn, step back far enough to see the arm around the workspace
+        centre, size = (lo + hi) / 2, max(float(np.max(hi - lo)), 0.45 if trace.scene_meshes else 0.2)
         self.server.initial_camera.look_at = tuple(centre)
         self.server.initial_camera.position = tuple(centre + size * np.array([1.2, -1.2, 0.9]))
 
@@ -136,6 +225,10 @@ class Viewer:
         from viser import uplot
 
         gui = self.server.gui
+        self.camera_image = None
+        if trace.camera is not None:
+            self.camera_image = gui.add_image(trace.camera[0], label="camera", format="jpeg")
+            self._gui_episode.append(self.camera_image)
         with self._streams_folder:
             for k, skill in enumerate(trace.skill_names):
                 for f, label in enumerate(trace.labels(k)):
@@ -169,6 +262,11 @@ class Viewer:
             for name, poses in trace.objects.items():
                 node = self.nodes[f"/world/objects/{name}"]
                 node.position, node.wxyz = poses[i, :3], poses[i, 3:7]
+            for body, poses in (trace.scene_poses or {}).items():
+                node = self.nodes[f"/world/scene/{body}"]
+                node.position, node.wxyz = poses[i, :3], poses[i, 3:7]
+            if self.camera_image is not None:
+                self.camera_image.image = trace.camera[i]
             if not len(trace.calls):
                 return
             c = trace.call_at(i)
@@ -204,7 +302,7 @@ class Viewer:
         rows = [f"| {lab} | " + " | ".join(f"{v:.2f}" for v in w[f]) + " |"
                 for f, lab in enumerate(t.labels(k)[: int(t.n_streams[c])])]
         p = t.step_progress[min(i, t.steps - 1)] if t.steps else float("nan")
-        head = (f"**{m['task']}** seed {m['seed']}: {'success' if m['success'] else 'failure'}  \n"
+        head = (f"**{m['task']}** {_method(m)}, seed {m['seed']}: {'success' if m['success'] else 'failure'}  \n"
                 f"step {i}/{t.steps}, call {c}, skill {t.skill_names[k]}, progress {p:.2f}")
         extra = ", ".join(f"{key} {m[key]}" for key in ("composer", "weighting") if key in m)
         table = ["", "| stream | pos | rot | grip |", "|---|---|---|---|", *rows]
