@@ -3,8 +3,9 @@
 A demo set is stored in ManiSkill's own trajectory format, as its ``RecordEpisode``
 wrapper writes it (``trajectories.h5`` + ``trajectories.json``), so ManiSkill's tools
 read our files. Each ``traj_i`` group also holds a ``msgbench`` group with the per-step
-quantities MSG trains on. A ``manifest.json`` with file hashes is written last; a set
-without it, or whose hashes differ, is corrupt and is never reused.
+quantities MSG trains on. A ``manifest.json`` with file hashes is written last, then a
+``SHA256SUMS`` of every file (manifest included, see :mod:`msgbench.checksum`); a set
+without them, or whose hashes differ, is corrupt and is never reused.
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from msgbench import versions
 from msgbench.atomic import atomic_folder
+from msgbench.checksum import SUMS_NAME, ChecksumError, verify_folder
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: SHA256SUMS beside the manifest
 H5_NAME = "trajectories.h5"
 JSON_NAME = "trajectories.json"
 MANIFEST_NAME = "manifest.json"
@@ -84,8 +87,8 @@ def cache_root() -> Path:
 def demo_key(task: str, env_id: str, expert_version: int, seed: int, n: int,
              env_kwargs: dict, variation: dict) -> str:
     """Content key of a demo set: exactly the options that change it."""
-    payload = dict(format=FORMAT_VERSION, task=task, env_id=env_id, expert_version=expert_version,
-                   seed=seed, n=n, env_kwargs=env_kwargs, variation=variation)
+    payload = dict(format=FORMAT_VERSION, code=versions.DEMO_VERSION, task=task, env_id=env_id,
+                   expert_version=expert_version, seed=seed, n=n, env_kwargs=env_kwargs, variation=variation)
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -203,8 +206,18 @@ def write_demo_set(spec, n: int, seed: int, dest: Path, **kwargs) -> dict[str, A
         meta = record_demos(spec, n, seed, tmp, **kwargs)
         meta["files"] = {name: _sha256(tmp / name) for name in (H5_NAME, JSON_NAME)}
         meta["format"] = FORMAT_VERSION
+        meta["code_version"] = versions.DEMO_VERSION
         (tmp / MANIFEST_NAME).write_text(json.dumps(meta, indent=2))
+        seal_folder(tmp)
     return meta
+
+
+def seal_folder(path: Path) -> None:
+    """Write the folder's ``SHA256SUMS`` (of every other file in it)."""
+    from msgbench.checksum import sums_text
+
+    files = {str(f.relative_to(path)): f.read_bytes() for f in sorted(Path(path).rglob("*")) if f.is_file()}
+    (Path(path) / SUMS_NAME).write_bytes(sums_text(files))
 
 
 SKILL_SOURCES = ("expert", "gripper")
@@ -250,6 +263,10 @@ def load_demo_set(path: Path) -> DemoSet:
     manifest = path / MANIFEST_NAME
     if not manifest.is_file():
         raise DemoFileError(f"{manifest}: missing; the demo set was not finished. Delete {path} and rerun")
+    try:
+        verify_folder(path, f"delete {path} and rerun (msgbench run re-records it by itself)")
+    except ChecksumError as e:
+        raise DemoFileError(str(e)) from None
     try:
         meta = json.loads(manifest.read_text())
     except json.JSONDecodeError as e:

@@ -1,5 +1,6 @@
 """Stream checkpoints: one safetensors file holding weights and, in its metadata, everything
-else DESIGN.md lists: config, normalisation, prior, frame name, skill, format version."""
+else DESIGN.md lists: config, normalisation, prior, frame name, skill, format version, and
+the file's own SHA-256 (:mod:`msgbench.checksum`), verified by every read."""
 
 from __future__ import annotations
 
@@ -8,12 +9,13 @@ import os
 from pathlib import Path
 
 
+from msgbench.checksum import ChecksumError, placeholder, seal_blob, verify_blob
 from msgbench.policy.priors import MixtureData
 from msgbench.policy.stream import StreamConfig, StreamModel
 from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import VarianceTable
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the file carries its SHA-256 (msgbench_sha256)
 
 
 class CheckpointError(RuntimeError):
@@ -39,23 +41,47 @@ def save_stream(model: StreamModel, path: Path, extra: dict | None = None) -> Pa
         extra=extra or {},
     )
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    save_file(tensors, str(tmp), metadata={"msgbench": json.dumps(meta)})
+    save_file(tensors, str(tmp), metadata={"msgbench": json.dumps(meta), **placeholder()})
+    tmp.write_bytes(seal_blob(tmp.read_bytes()))
     os.replace(tmp, path)
     return path
 
 
-def read_metadata(path: Path) -> dict:
-    """The msgbench metadata of a checkpoint, without loading weights."""
-    from safetensors import safe_open
+def fix_hint(path: Path) -> str:
+    return f"delete {path} and rerun (msgbench run retrains it by itself)"
 
+
+def verify_checkpoint(blob: bytes, path: Path | str) -> str:
+    """Check a checkpoint's bytes against the SHA-256 they carry; returns the digest.
+
+    Raises:
+        CheckpointError: the bytes are damaged, truncated, or carry no digest.
+    """
+    try:
+        return verify_blob(blob, path, fix_hint(Path(path)))
+    except ChecksumError as e:
+        raise CheckpointError(str(e)) from None
+
+
+def _read_verified(path: Path) -> bytes:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint")
+    blob = path.read_bytes()
+    verify_checkpoint(blob, path)
+    return blob
+
+
+def read_metadata(path: Path, blob: bytes | None = None) -> dict:
+    """The msgbench metadata of a checkpoint (its bytes verified), without loading weights."""
+    from msgbench.checksum import read_header
+
+    path = Path(path)
+    blob = _read_verified(path) if blob is None else blob
     try:
-        with safe_open(str(path), framework="pt") as f:
-            raw = (f.metadata() or {}).get("msgbench")
-    except Exception as e:  # safetensors raises its own error types for bad headers
-        raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from e
+        raw = (read_header(blob, str(path))[1].get("__metadata__") or {}).get("msgbench")
+    except ChecksumError as e:
+        raise CheckpointError(str(e)) from None
     if raw is None:
         raise CheckpointError(f"{path}: not a msgbench stream checkpoint (no msgbench metadata)")
     meta = json.loads(raw)
@@ -69,14 +95,15 @@ def load_stream(path: Path) -> StreamModel:
     """Load a stream saved by :func:`save_stream`, in eval mode.
 
     Raises:
-        CheckpointError: missing or corrupt file, another format version, or weights that do
-            not fit the stored config.
+        CheckpointError: missing or damaged file (its SHA-256 differs), another format
+            version, or weights that do not fit the stored config.
     """
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
-    meta = read_metadata(path)
+    blob = _read_verified(path)  # read once: the bytes checked are the bytes loaded
+    meta = read_metadata(path, blob)
     try:
-        tensors = load_file(str(path))
+        tensors = load(blob)
     except Exception as e:
         raise CheckpointError(f"{path}: weights cannot be read ({e})") from e
     cfg = StreamConfig.from_dict(meta["config"])

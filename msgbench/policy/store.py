@@ -1,7 +1,8 @@
 """Trained streams cached by content key: every option that changes a stream, and nothing else.
 
 A stream is shared by every policy (baseline or MSG composer) that uses it: the key
-holds the demo set, the skill, the frame, the stream config and the training config.
+holds the demo set, the skill, the frame, the stream config, the training config and the
+training code's version (``versions.TRAIN_VERSION``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+from msgbench import versions
 from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import DemoSet, cache_root
 from msgbench.policy.baselines import StreamChoice
@@ -25,7 +27,7 @@ def stream_key(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: Stre
     """The content key; ``demos`` is a DemoSet or its (task, key), so that a planner can
     compute keys before the demos exist."""
     task, demo_key = (demos.task, demos.key) if isinstance(demos, DemoSet) else demos
-    payload = dict(format=FORMAT_VERSION, demos=demo_key, task=task, skill=choice.skill,
+    payload = dict(format=FORMAT_VERSION, code=versions.TRAIN_VERSION, demos=demo_key, task=task, skill=choice.skill,
                    frame=choice.frame, context=list(choice.context), config=cfg.to_dict(),
                    train=train.to_dict())
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
@@ -43,7 +45,12 @@ def stream_path(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: Str
 def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig, *,
                root: Path | None = None,
                progress: Callable[[int, float], None] | None = None) -> tuple[StreamModel, bool]:
-    """The cached stream for these options, trained now if absent. Returns (model, was_cached)."""
+    """The cached stream for these options, trained now if absent. Returns (model, was_cached).
+
+    Raises:
+        CheckpointError: the cached file is damaged (its SHA-256 differs); the message
+            names it. It is never trained over silently.
+    """
     cfg = dataclasses.replace(cfg, context=tuple(choice.context))
     path = stream_path(demos, choice, cfg, train, root)  # same key as the caller's cfg
     if path.exists():

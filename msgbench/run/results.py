@@ -7,7 +7,11 @@
                            episodes.parquet  per episode: seed, success, steps, wall time
                            traces/*.rrd    Rerun recordings, where the suite asks for them
                            failed.json     instead of metrics, for a cell that failed
+                           SHA256SUMS      every other file's SHA-256, checked by every read
     results/<suite>/table.parquet          one row per cell
+
+``suite.json`` and each ``metrics.json`` hold a ``provenance`` record (commit, dirty tree,
+package versions, code versions, machine, wall times; :mod:`msgbench.provenance`).
 """
 
 from __future__ import annotations
@@ -17,11 +21,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from msgbench.checksum import ChecksumError, seal, verify_folder
 from msgbench.report.stats import wilson_interval
 from msgbench.run.artefacts import write_folder
 from msgbench.suite.plan import Cell, Plan
 
-DONE, FAILED, MISSING = "done", "failed", "missing"
+DONE, FAILED, MISSING, CORRUPT = "done", "failed", "missing", "corrupt"
 
 
 def cell_dir(suite_dir: Path, key: str) -> Path:
@@ -29,10 +34,27 @@ def cell_dir(suite_dir: Path, key: str) -> Path:
 
 
 def cell_status(suite_dir: Path, key: str) -> str:
+    """done, failed or missing; corrupt for a cell folder whose files differ from its
+    SHA256SUMS (never counted as done: ``msgbench run`` redoes it)."""
     d = cell_dir(suite_dir, key)
-    if (d / "metrics.json").is_file():
-        return DONE
-    return FAILED if (d / "failed.json").is_file() else MISSING
+    if not (d / "metrics.json").is_file():
+        return FAILED if (d / "failed.json").is_file() else MISSING
+    try:
+        verify_cell(suite_dir, key)
+    except ChecksumError:
+        return CORRUPT
+    return DONE
+
+
+def verify_cell(suite_dir: Path, key: str, suite: str | None = None) -> None:
+    """Check a cell's folder (metrics, episodes, traces) against its SHA256SUMS.
+
+    Raises:
+        ChecksumError: naming the damaged file, and that ``msgbench run`` redoes the cell.
+    """
+    name = suite or Path(suite_dir).name
+    verify_folder(cell_dir(suite_dir, key),
+                  f"`msgbench run {name}` (with the same options) evaluates the cell again and replaces it")
 
 
 def metrics(cell: Cell, rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
@@ -43,23 +65,27 @@ def metrics(cell: Cell, rows: list[dict[str, Any]], seconds: float) -> dict[str,
                 streams=[[s.id for s in skill] for skill in cell.streams])
 
 
-def write_cell(suite_dir: Path, cell: Cell, result: dict[str, Any], seconds: float) -> dict[str, Any]:
-    """The cell's folder, written atomically with its metrics."""
+def write_cell(suite_dir: Path, cell: Cell, result: dict[str, Any], seconds: float,
+               provenance: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The cell's folder, written atomically with its metrics and SHA256SUMS.
+    ``provenance``: what produced it (the driver's record, with the worker's machine)."""
     from msgbench.run.stages import episodes_parquet
 
     m = metrics(cell, result["episodes"], seconds)
+    if provenance is not None:
+        m["provenance"] = provenance
     files = {"spec.json": json.dumps(cell.describe(), indent=2).encode(),
              "episodes.parquet": episodes_parquet(result["episodes"]),
              "metrics.json": json.dumps(m, indent=2).encode()}
     files.update({f"traces/{name}": blob for name, blob in result.get("traces", {}).items()})
-    write_folder(files, cell_dir(suite_dir, cell.key))
+    write_folder(seal(files), cell_dir(suite_dir, cell.key))
     return m
 
 
 def write_failure(suite_dir: Path, cell: Cell, stage: str, error: str) -> None:
     rec = dict(cell.describe(), status=FAILED, stage=stage, error=error, time=time.time())
-    write_folder({"spec.json": json.dumps(cell.describe(), indent=2).encode(),
-                  "failed.json": json.dumps(rec, indent=2).encode()}, cell_dir(suite_dir, cell.key))
+    write_folder(seal({"spec.json": json.dumps(cell.describe(), indent=2).encode(),
+                       "failed.json": json.dumps(rec, indent=2).encode()}), cell_dir(suite_dir, cell.key))
 
 
 class EventLog:
@@ -82,6 +108,18 @@ def read_events(suite_dir: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+RETRY_EVENT = "retry"
+
+
+def retry_counts(suite_dir: Path) -> dict[str, int]:
+    """Retried tasks in the suite's event log, by kind (demos, streams, cells), over every run."""
+    out: dict[str, int] = {}
+    for e in read_events(suite_dir):
+        if e["event"] == RETRY_EVENT:
+            out[e["kind"]] = out.get(e["kind"], 0) + 1
+    return out
+
+
 def collect_table(suite_dir: Path, plan: Plan | None = None):
     """One row per cell of the folder (and, given the plan, a 'missing' row for each cell
     not yet run). Works on a partial run."""
@@ -92,6 +130,8 @@ def collect_table(suite_dir: Path, plan: Plan | None = None):
         for name in ("metrics.json", "failed.json"):
             if (d / name).is_file():
                 rec = json.loads((d / name).read_text())
+                git = (rec.pop("provenance", None) or {}).get("git") or {}
+                rec["commit"], rec["dirty"] = git.get("commit"), git.get("dirty")
                 if plan is None or rec["key"] in {c.key for c in plan.cells}:
                     rows.append(rec)
                     seen.add(rec["key"])
@@ -101,7 +141,8 @@ def collect_table(suite_dir: Path, plan: Plan | None = None):
             rows.append(dict(cell.describe(), status=MISSING))
     cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
             "particles", "status",
-            "episodes", "successes", "success", "ci95", "mean_steps", "eval_seconds", "key", "error"]
+            "episodes", "successes", "success", "ci95", "mean_steps", "eval_seconds", "key", "error",
+            "commit", "dirty"]
     df = pd.DataFrame(rows)
     for c in cols:
         if c not in df:

@@ -4,6 +4,11 @@ The driver owns every file. Workers get their inputs as bytes through Ray's obje
 store and return their artefacts as bytes, so no shared filesystem is assumed; the
 driver writes each one atomically (a temporary name, then a rename). A rerun skips
 whatever is already written, so ``kill -9`` loses only the work in flight.
+
+Every artefact is verified against its SHA-256 when the driver reads it from its cache or
+receives it from a worker; a damaged cache entry or cell is logged (``*_corrupt``),
+removed and made again, never reused. Failed tasks are retried by the driver, not by Ray,
+so that each retry is logged (``retry``, with the error that caused it).
 """
 
 from __future__ import annotations
@@ -11,20 +16,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 import uuid
 from pathlib import Path
 from typing import Any
 
+from msgbench.checksum import ChecksumError, verify_files
 from msgbench.run.artefacts import pack_folder, write_file, write_folder
 from msgbench.run.results import (
+    CORRUPT,
     DONE,
+    RETRY_EVENT,
     EventLog,
+    cell_dir,
     cell_status,
     collect_table,
+    verify_cell,
     write_cell,
     write_failure,
 )
+from msgbench.provenance import provenance
 from msgbench.suite.plan import Cell, Plan, StreamJob
 
 
@@ -56,16 +68,26 @@ def _error_text(e: BaseException) -> str:
     return re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip() or repr(e)
 
 
+def _remove(path: Path) -> None:
+    """Remove a damaged cache entry (a folder or a file), so that nothing reuses it."""
+    if path.is_dir():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists():
+        path.unlink()
+
+
 class _Driver:
     def __init__(self, plan: Plan, suite_dir: Path, cache: Path | None, threads: int, retries: int,
-                 log: EventLog, progress, streams: list[StreamJob]):
+                 log: EventLog, progress, streams: list[StreamJob], provenance: dict[str, Any] | None = None):
         import ray
 
         from msgbench.run import stages
 
         self.ray, self.plan, self.suite_dir, self.cache = ray, plan, suite_dir, cache
         self.threads, self.log, self.progress = threads, log, progress
-        opts = dict(num_cpus=1, max_retries=retries, retry_exceptions=True)
+        self.retries, self.provenance = retries, provenance
+        # Ray retries nothing itself: the driver does (``submit``), and logs each retry
+        opts = dict(num_cpus=1, max_retries=0, retry_exceptions=False)
         # simulator stages get a fresh worker process each, so no simulator state leaks
         self.record = ray.remote(max_calls=1, **opts)(stages.record_demos)
         self.train = ray.remote(**opts)(stages.train_stream)
@@ -73,11 +95,20 @@ class _Driver:
         self.demo_ref: dict[str, Any] = {}
         self.stream_ref: dict[str, Any] = {}
         self.failed: dict[str, str] = {}  # demo key or stream id -> error
-        self.pending: dict[Any, tuple[str, Any, float]] = {}
+        self.pending: dict[Any, tuple[str, Any, float, int, Any]] = {}  # ref -> kind, ident, t0, attempt, call
         self.local_demos: dict[str, Any] = {}
         self.streams_of: dict[str, list[StreamJob]] = {}  # demo key -> the streams trained on it
         for job in streams:
             self.streams_of.setdefault(job.demos.key, []).append(job)
+
+    def submit(self, kind: str, ident: Any, call, attempt: int = 0) -> None:
+        """Start ``call()`` (a Ray ``.remote`` call) as attempt ``attempt`` of a task."""
+        self.pending[call()] = (kind, ident, time.time(), attempt, call)
+
+    def corrupt(self, kind: str, ident: str, path: Path, error: str) -> None:
+        """A damaged cache entry: logged with the file it names, removed, made again."""
+        self.log(f"{kind}_corrupt", ident, path=str(path), error=error)
+        _remove(path)
 
     # demos -------------------------------------------------------------------------
     def start_demos(self, keys: set[str]) -> None:
@@ -85,11 +116,16 @@ class _Driver:
             job = self.plan.demo_jobs[key]
             path = job.path(self.cache)
             if (path / "manifest.json").is_file():
-                self.demos_ready(key, pack_folder(path))
-                self.progress.advance("demos")
-            else:
-                ref = self.record.remote(job, self.threads)
-                self.pending[ref] = ("demos", key, time.time())
+                files = pack_folder(path)
+                try:
+                    verify_files(files, path, "it is recorded again")
+                except ChecksumError as e:
+                    self.corrupt("demos", key, path, str(e))
+                else:
+                    self.demos_ready(key, files)
+                    self.progress.advance("demos")
+                    continue
+            self.submit("demos", key, lambda job=job: self.record.remote(job, self.threads))
 
     def demos_ready(self, key: str, files) -> None:
         """Share the demo set with the workers and start the streams trained on it."""
@@ -111,15 +147,23 @@ class _Driver:
         return job.path(m, self.cache)
 
     def start_streams(self, jobs: list[StreamJob]) -> None:
+        from msgbench.policy.checkpoint import CheckpointError, verify_checkpoint
+
         for job in jobs:  # each job once: called when its demo set becomes ready
             path = self.stream_path(job)
             if path.is_file():
-                self.stream_ref[job.id] = self.ray.put(path.read_bytes())
-                self.log("stream_cached", job.id, path=str(path))
-                self.progress.advance("streams")
-            else:
-                ref = self.train.remote(job, self.demo_ref[job.demos.key], self.threads)
-                self.pending[ref] = ("streams", job.id, time.time())
+                blob = path.read_bytes()
+                try:
+                    verify_checkpoint(blob, path)
+                except CheckpointError as e:
+                    self.corrupt("stream", job.id, path, str(e))
+                else:
+                    self.stream_ref[job.id] = self.ray.put(blob)
+                    self.log("stream_cached", job.id, path=str(path))
+                    self.progress.advance("streams")
+                    continue
+            self.submit("streams", job.id, lambda job=job: self.train.remote(job, self.demo_ref[job.demos.key],
+                                                                             self.threads))
 
     # cells -------------------------------------------------------------------------------
     def cell_blocker(self, cell: Cell) -> str | None:
@@ -137,16 +181,28 @@ class _Driver:
 
     def start_cell(self, cell: Cell) -> None:
         flat = [self.stream_ref[j.id] for s in cell.streams for j in s]
-        ref = self.evaluate.remote(cell, self.threads, self.demo_ref[cell.demos.key], *flat)
-        self.pending[ref] = ("cells", cell, time.time())
+        self.submit("cells", cell, lambda: self.evaluate.remote(cell, self.threads, self.demo_ref[cell.demos.key],
+                                                                *flat))
 
     # results --------------------------------------------------------------------------------
-    def finish(self, ref) -> tuple[str, Any, Any]:
-        kind, ident, t0 = self.pending.pop(ref)
+    def finish(self, ref) -> tuple[str, Any, Any] | None:
+        """Write a finished task's artefact. None: the task failed and was started again."""
+        from msgbench.policy.checkpoint import verify_checkpoint
+
+        kind, ident, t0, attempt, call = self.pending.pop(ref)
         try:
             out = self.ray.get(ref)
-        except Exception as e:  # the task failed after its retries: record it, go on
-            return kind, ident, e
+            if kind == "demos":  # what arrives is checked before it is written
+                verify_files(out, self.plan.demo_jobs[ident].path(self.cache), "the task is run again")
+            elif kind == "streams":
+                verify_checkpoint(out[0], self.stream_path(self.plan.stream_jobs[ident]))
+        except Exception as e:
+            if attempt < self.retries:
+                key = ident.key if kind == "cells" else ident
+                self.log(RETRY_EVENT, key, kind=kind, attempt=attempt + 1, of=self.retries, error=_error_text(e))
+                self.submit(kind, ident, call, attempt + 1)
+                return None
+            return kind, ident, e  # the task failed after its retries: record it, go on
         seconds = time.time() - t0
         if kind == "demos":
             job = self.plan.demo_jobs[ident]
@@ -161,7 +217,10 @@ class _Driver:
             self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
                      skill=job.choice.skill, frame=job.choice.frame, **info)
         else:  # the worker's own time; ``waited`` adds the time queued behind other tasks
-            m = write_cell(self.suite_dir, ident, out, out.get("seconds", seconds))
+            prov = dict(self.provenance or {}, worker=out.pop("worker", None),
+                        wall=dict(started=t0, finished=time.time(), eval_seconds=out.get("seconds"),
+                                  waited=seconds, attempts=attempt + 1))
+            m = write_cell(self.suite_dir, ident, out, out.get("seconds", seconds), prov)
             self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
                      success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds)
         return kind, ident, None
@@ -171,9 +230,13 @@ def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
     """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
     from msgbench.run.stages import evaluate_cell
 
+    from msgbench.provenance import machine, packages
+
     it = iter(stream_blobs)
     grouped = [[next(it) for _ in skill] for skill in cell.streams]
-    return evaluate_cell(cell, demo_files, grouped, threads)
+    out = evaluate_cell(cell, demo_files, grouped, threads)
+    out["worker"] = dict(machine=machine(), packages=packages(), threads=threads)  # where the episodes ran
+    return out
 
 
 class _Progress:
@@ -209,6 +272,13 @@ class _Progress:
             self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})")
 
 
+def _write_suite_json(plan: Plan, suite_dir: Path, prov: dict[str, Any]) -> None:
+    """The suite as run, with the provenance of the run (``provenance``; rewritten at its end
+    with the wall time)."""
+    data = dict(plan.suite.model_dump(mode="json"), provenance=prov)
+    write_file(json.dumps(data, indent=2).encode(), suite_dir / "suite.json")
+
+
 def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address: str | None = None,
              threads: int | None = None, cache: Path | None = None, console=None,
              progress: bool = True) -> RunSummary:
@@ -223,10 +293,20 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
         threads = max(1, cpus // workers) if not address else 1
     suite_dir = Path(suite_dir)
     suite_dir.mkdir(parents=True, exist_ok=True)
-    (suite_dir / "suite.json").write_text(json.dumps(plan.suite.model_dump(mode="json"), indent=2))
     log = EventLog(suite_dir, uuid.uuid4().hex[:8])
     t0 = time.time()
-    todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
+    prov = provenance()
+    run_info = dict(id=log.run_id, started=t0, workers=workers, threads=threads, address=address)
+    _write_suite_json(plan, suite_dir, dict(prov, run=run_info))
+    status = {c.key: cell_status(suite_dir, c.key) for c in plan.cells}
+    for c in plan.cells:
+        if status[c.key] == CORRUPT:  # damaged results: logged, removed, evaluated again
+            try:
+                verify_cell(suite_dir, c.key, plan.suite.name)
+            except ChecksumError as e:
+                log("cell_corrupt", c.key, method=c.method.label(), task=c.task.name, error=str(e))
+            _remove(cell_dir(suite_dir, c.key))
+    todo = [c for c in plan.cells if status[c.key] != DONE]
     skipped = len(plan.cells) - len(todo)
     streams = {j.id: j for c in todo for s in c.streams for j in s}
     demo_keys = {c.demos.key for c in todo}
@@ -239,7 +319,7 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     try:
         with bar.bar:
             d = _Driver(plan, suite_dir, cache, threads, plan.suite.run.max_retries, log, bar,
-                        list(streams.values()))
+                        list(streams.values()), prov)
             d.start_demos(demo_keys)
             waiting = list(todo)
             while waiting or d.pending:
@@ -266,7 +346,10 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
                     break
                 ready, _ = ray.wait(list(d.pending), num_returns=1, timeout=1.0)
                 for ref in ready:
-                    kind, ident, err = d.finish(ref)
+                    finished = d.finish(ref)
+                    if finished is None:  # started again
+                        continue
+                    kind, ident, err = finished
                     if err is None:
                         bar.advance(kind)
                         done += kind == "cells"
@@ -290,4 +373,6 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
         collect_table(suite_dir, plan).to_parquet(suite_dir / "table.parquet", index=False)
     seconds = time.time() - t0
     log("run_end", plan.suite.name, done=done, failed=failed, seconds=seconds)
+    _write_suite_json(plan, suite_dir, dict(prov, run=dict(run_info, finished=time.time(), seconds=seconds,
+                                                           done=done, failed=failed)))
     return RunSummary(len(plan.cells), done, failed, skipped, seconds, workers, threads)

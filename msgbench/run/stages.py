@@ -16,10 +16,10 @@ import torch
 
 from msgbench.run.artefacts import (
     Files,
+    local_file,
+    local_folder,
     node_cache,
     pack_folder,
-    write_file,
-    write_folder,
 )
 from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
 
@@ -29,13 +29,11 @@ def _threads(n: int) -> None:
 
 
 def local_demos(job: DemoJob, files: Files):
-    """The demo set, unpacked once per node under its content key."""
+    """The demo set, unpacked once per node under its content key (a copy that does not
+    verify, or differs from the one sent, is replaced)."""
     from msgbench.data.demos import load_demo_set
 
-    path = job.path(node_cache())
-    if not (path / "manifest.json").exists():
-        write_folder(files, path)
-    return load_demo_set(path)
+    return load_demo_set(local_folder(files, job.path(node_cache())))
 
 
 def n_samples(job: StreamJob, demos) -> int:
@@ -127,9 +125,7 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     for skill_jobs, blobs in zip(cell.streams, stream_blobs):
         skill = []
         for job, blob in zip(skill_jobs, blobs):
-            path = job.path(n_samples(job, demos) if job.epochs else None, node_cache())
-            if not path.exists():
-                write_file(blob, path)
+            path = local_file(blob, job.path(n_samples(job, demos) if job.epochs else None, node_cache()))
             skill.append(load_stream(path))
         streams.append(skill)
     policy = build_policy(cell, streams, demos)

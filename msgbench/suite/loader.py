@@ -13,10 +13,11 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-from msgbench.suite.schema import Method, Suite
+from msgbench.suite.schema import FieldError, Method, Suite
 
 Loc = tuple[Any, ...]
 GRID_KEY = "grid"
+MAX_BYTES = 1 << 20  # a suite is a page of YAML; anything larger is not one
 
 
 class SuiteError(ValueError):
@@ -38,14 +39,58 @@ def _lines(node: yaml.Node, loc: Loc = (), out: dict[Loc, int] | None = None) ->
     return out
 
 
-def _read(path: Path) -> tuple[dict[str, Any], dict[Loc, int]]:
+def _field(loc: Loc) -> str:
+    return ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
+
+
+def _text(path: Path) -> str:
+    """The file's text; a SuiteError for anything that is not a readable UTF-8 file of at most 1 MB."""
     try:
-        text = path.read_text()
+        if path.is_dir():
+            raise SuiteError(f"{path}: is a folder, not a suite file (give a .yaml file in it)")
+        size = path.stat().st_size
+        if size > MAX_BYTES:
+            raise SuiteError(f"{path}: {size} bytes; a suite file is at most {MAX_BYTES} bytes (1 MB)")
+        blob = path.read_bytes()
     except FileNotFoundError:
         raise SuiteError(f"{path}: no such suite file") from None
+    except OSError as e:
+        raise SuiteError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if len(blob) > MAX_BYTES:  # grew since stat
+        raise SuiteError(f"{path}: over {MAX_BYTES} bytes; a suite file is at most 1 MB")
     try:
-        data = yaml.safe_load(text)
+        return blob.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = blob.count(b"\n", 0, e.start) + 1
+        col = e.start - (blob.rfind(b"\n", 0, e.start) + 1) + 1
+        raise SuiteError(f"{path}:{line}: not UTF-8 text (byte 0x{blob[e.start]:02x} at column {col}); "
+                         "save the file as UTF-8") from None
+
+
+def _no_duplicate_keys(node: yaml.Node, path: Path, loc: Loc = ()) -> None:
+    """YAML lets a later key replace an earlier one silently; a suite may not."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[Any, int] = {}
+        for k, v in node.value:
+            key = k.value
+            line = k.start_mark.line + 1
+            if key in seen and key != "<<":
+                raise SuiteError(f"{path}:{line}: {_field((*loc, key))}: given twice in one mapping (first on "
+                                 f"line {seen[key]}); keep one")
+            seen[key] = line
+            _no_duplicate_keys(v, path, (*loc, key))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _no_duplicate_keys(v, path, (*loc, i))
+
+
+def _read(path: Path) -> tuple[dict[str, Any], dict[Loc, int]]:
+    text = _text(path)
+    try:
         node = yaml.compose(text)
+        if node is not None:
+            _no_duplicate_keys(node, path)
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f":{mark.line + 1}" if mark else ""
@@ -108,6 +153,9 @@ def _format(e: ValidationError, path: Path, lines: dict[Loc, int], origin: dict[
     msgs = []
     for err in e.errors():
         loc = tuple(err["loc"])
+        cause = (err.get("ctx") or {}).get("error")
+        if isinstance(cause, FieldError):  # a check that names a field below the validated one
+            loc = (*loc, *cause.loc)
         if loc[:1] == ("methods",) and len(loc) > 1 and isinstance(loc[1], int):
             src = origin.get(loc[1], (loc[1],))
             if len(src) > 2 and src[1] == GRID_KEY:  # an expanded grid entry
@@ -115,7 +163,7 @@ def _format(e: ValidationError, path: Path, lines: dict[Loc, int], origin: dict[
                 src = (src[0], GRID_KEY) if rest and rest[0] in src[2:] else src[:1]
             loc = ("methods", *src, *loc[2:])
         line = next((lines[loc[:n]] for n in range(len(loc), 0, -1) if loc[:n] in lines), None)
-        field = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
+        field = _field(loc)
         msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
         shown = "" if err["type"] in ("missing", "value_error") or isinstance(got, dict) else f" (got {got!r})"

@@ -15,6 +15,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from msgbench import versions
 from msgbench.data.demos import cache_root, demo_key
 from msgbench.policy.baselines import StreamChoice, baseline_streams, msg_streams
 from msgbench.policy.network import NetConfig
@@ -71,7 +72,8 @@ class StreamJob:
     def id(self) -> str:
         """Identity before the step count is resolved (equal to the key's inputs otherwise)."""
         return content_key(dict(demos=self.demos.key, choice=dataclasses.asdict(self.choice),
-                                cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs))
+                                cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs,
+                                code=versions.TRAIN_VERSION))
 
     def train_config(self, n_samples: int | None = None) -> TrainConfig:
         if self.epochs is None:
@@ -113,12 +115,14 @@ class Cell:
         return content_key(self.identity())
 
     def identity(self) -> dict[str, Any]:
-        """Exactly what changes the cell's results (not its label, not its traces). Options
-        at their defaults that came later (frames, variation) stay out, so earlier keys hold."""
+        """Exactly what changes the cell's results (not its label, not its traces), with the
+        evaluation code's version (``versions.EVAL_VERSION``). Options at their defaults that
+        came later (frames, variation) stay out, so earlier keys hold."""
         method = self.method.model_dump(exclude={"name"})
         if method["frames"] == "sim":
             del method["frames"]
-        out = dict(task=self.task.model_dump(), demos=self.demos.key, seed=self.seed, method=method,
+        out = dict(code=versions.EVAL_VERSION, task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
+                   method=method,
                    streams=[[s.id for s in skill] for skill in self.streams],
                    eval=self.eval, eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
         if self.variation_options:

@@ -23,19 +23,39 @@ def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, A
     path = Path(arg)
     snapshot = results / path.stem / "suite.json"
     if prefer_run and snapshot.is_file() and not overrides:
-        import json
-
-        return Suite.model_validate(json.loads(snapshot.read_text()))
+        return read_snapshot(snapshot)
     if path.suffix in (".yaml", ".yml") or path.is_file():
         return load_suite(path, overrides)
     if (SUITES_DIR / f"{arg}.yaml").is_file():
         return load_suite(SUITES_DIR / f"{arg}.yaml", overrides)
     if snapshot.is_file():
-        import json
-
-        data = json.loads(snapshot.read_text())
-        data.update(overrides or {})
-        return Suite.model_validate(data)
+        return read_snapshot(snapshot, overrides)
     known = ", ".join(p.stem for p in suite_files()) or "none"
     raise SuiteError(f"{arg}: no such suite file, no suites/{arg}.yaml and no {snapshot}; "
                      f"suites here: {known}")
+
+
+def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
+    """The suite a run wrote to ``suite.json`` (its ``provenance`` record set aside). The
+    machine checks (``physx_cuda`` needs CUDA) are skipped: the run may have been elsewhere."""
+    import json
+
+    from pydantic import ValidationError
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        data.pop("provenance", None)
+        data.update(overrides or {})
+        return Suite.model_validate(data, context={"check_machine": False})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValidationError) as e:
+        raise SuiteError(f"{path}: not a readable suite snapshot ({e}); run the suite again to rewrite it") from None
+
+
+def snapshot_provenance(path: Path) -> dict[str, Any]:
+    """The ``provenance`` record of a run's ``suite.json`` ({} if it has none)."""
+    import json
+
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8")).get("provenance") or {}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from msgbench.compose.composers import COMPOSERS
 from msgbench.compose.weights import WEIGHTINGS
@@ -19,11 +19,43 @@ from msgbench.policy.priors import PRIORS
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 DEFAULT_PARTICLES = 16  # K for particle weightings when a method does not say
+DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (data.demos.record_demos)
 
 Composer = Literal[COMPOSERS]  # type: ignore[valid-type]
 WeightingName = Literal[WEIGHTINGS]  # type: ignore[valid-type]
 Baseline = Literal[BASELINES]  # type: ignore[valid-type]
 Prior = Literal[PRIORS]  # type: ignore[valid-type]
+
+
+class FieldError(ValueError):
+    """A check that belongs to a field below the one validated: ``loc`` is the path from
+    there (the loader adds it to the error's location, so the message names the field
+    and its line)."""
+
+    def __init__(self, loc: tuple[Any, ...], msg: str):
+        super().__init__(msg)
+        self.loc = loc
+
+
+# gym.make kwargs that msgbench itself relies on: the value it needs, and why.
+RESERVED_ENV_KWARGS: dict[str, tuple[Any, str]] = {
+    "control_mode": ("pd_ee_pose", "msgbench's experts and policies send pd_ee_pose actions (EE pose targets)"),
+    "obs_mode": ("state", "msgbench reads poses from the simulator and renders cameras itself"),
+    "robot_uids": ("panda", "the tasks' experts, TCP frames and gripper commands are the Panda's"),
+    "max_episode_steps": (None, "the step budget is the task's; cap evaluation with eval.max_steps"),
+    "num_envs": (None, "msgbench sets the number of parallel envs itself"),
+}
+CUDA_BACKENDS = ("physx_cuda", "gpu", "cuda")
+
+
+def _is_cuda_backend(v: Any) -> bool:
+    return isinstance(v, str) and v.split(":")[0] in CUDA_BACKENDS
+
+
+def _check_machine(info: ValidationInfo) -> bool:
+    """Machine checks (CUDA present) apply to a suite about to run here, not to the
+    snapshot of a run read back on another machine."""
+    return (info.context or {}).get("check_machine", True)
 
 
 class Strict(BaseModel):
@@ -112,6 +144,24 @@ class TaskEntry(Strict):
             return get_task(v).name
         except UnknownTaskError as e:
             raise ValueError(str(e)) from None
+
+    @field_validator("env_kwargs")
+    @classmethod
+    def _not_reserved(cls, v: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        for key, value in v.items():
+            if key in RESERVED_ENV_KWARGS:
+                need, why = RESERVED_ENV_KWARGS[key]
+                if need is None:
+                    raise FieldError((key,), f"msgbench sets {key} itself: {why} (got {value!r})")
+                if value != need:
+                    raise FieldError((key,), f"must be {need!r} (or left out): {why} (got {value!r})")
+            if key == "sim_backend" and _is_cuda_backend(value) and _check_machine(info):
+                import torch
+
+                if not torch.cuda.is_available():
+                    raise FieldError((key,), f"{value!r} runs the simulation on a CUDA GPU, and torch sees no "
+                                             "CUDA device here; use physx_cpu (the default) or run on a GPU machine")
+        return v
 
 
 class TrainOptions(Strict):
@@ -231,4 +281,29 @@ class Suite(Strict):
         names = [t.name for t in self.tasks]
         if len(set(names)) != len(names):
             raise ValueError(f"tasks are listed twice: {names}")
+        return self
+
+    @model_validator(mode="after")
+    def _horizons(self) -> Suite:
+        if self.eval.exec_horizon > self.model.horizon:
+            raise FieldError(("eval", "exec_horizon"),
+                             f"executes {self.eval.exec_horizon} actions of each chunk, but the model predicts "
+                             f"{self.model.horizon} (model.horizon); use at most {self.model.horizon}")
+        return self
+
+    @model_validator(mode="after")
+    def _demo_seeds_apart(self) -> Suite:
+        """Demos are recorded from reset seeds demo_seed, demo_seed + 1, ... (failed seeds
+        skipped, up to ``DEMO_TRIES`` x n of them): none may be an evaluation seed."""
+        from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
+
+        start = EVAL_SEED_START if self.eval.split == "test" else VAL_SEED_START
+        lo, hi = self.demo_seed, self.demo_seed + DEMO_TRIES * max(self.demos)  # demo seeds: [lo, hi)
+        elo, ehi = start, start + self.eval.episodes
+        if lo < ehi and elo < hi:
+            raise FieldError(("demo_seed",),
+                             f"{max(self.demos)} demos from seed {lo} may use reset seeds {lo}..{hi - 1} (failed "
+                             f"seeds are skipped, up to {DEMO_TRIES} x {max(self.demos)} tried), which overlaps the "
+                             f"{self.eval.split} seeds {elo}..{ehi - 1} it is evaluated on; use demo_seed <= "
+                             f"{max(0, elo - DEMO_TRIES * max(self.demos))} or >= {ehi}")
         return self

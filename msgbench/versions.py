@@ -1,0 +1,33 @@
+"""The versions of the code behind each stage's artefacts; every cache key holds its own.
+
+Bump a constant when a change to the code it names changes what that stage produces
+(not for refactors, speed-ups or comments that leave results bit-identical). A bump
+redoes exactly the work that depends on it, because the keys chain: a demo set's key
+holds ``DEMO_VERSION``; a stream's key holds ``TRAIN_VERSION`` and its demo set's key;
+a cell's key holds ``EVAL_VERSION`` and its streams' keys. So a new ``DEMO_VERSION``
+re-records, retrains and re-evaluates; a new ``TRAIN_VERSION`` retrains and re-evaluates;
+a new ``EVAL_VERSION`` only re-evaluates.
+
+Key functions read these as ``versions.X`` at call time (never ``from ... import X``),
+so one place decides and tests can bump a version for a moment.
+"""
+
+# Recording demos: tasks/ (experts, motion, env, task specs), data/demos.py. Each task
+# also has its own ``expert_version`` (in its TaskSpec) for a change to one expert alone.
+DEMO_VERSION = 1
+
+# Training a stream: data/dataset.py and skills.py, policy/ (stream, network, flow, priors,
+# units, variance, train, checkpoint contents).
+TRAIN_VERSION = 1
+
+# Evaluating a cell: compose/ (composers, weightings, the fused and batched paths),
+# policy/single.py and api.py, tasks/rollout.py and env.py, perception/, run/stages.py's
+# evaluate_cell and build_policy. Bump it whenever a change to composition, rollout or
+# evaluation code changes any result (success, steps, episode rows), batched evaluation
+# included: cells are reused by key, so an unbumped change would be reported as if it
+# had been measured.
+EVAL_VERSION = 1
+
+
+def all_versions() -> dict[str, int]:
+    return dict(demo=DEMO_VERSION, train=TRAIN_VERSION, eval=EVAL_VERSION)
