@@ -140,16 +140,23 @@ def train(
     else:
         typer.echo(f"error: --streams must be msg or one of {', '.join(BASELINES)}, got {streams!r}", err=True)
         raise typer.Exit(2)
+    from msgbench.data.demos import DemoFileError
+    from msgbench.policy.checkpoint import CheckpointError
+
     torch.set_num_threads(1)  # one core per process: two threads were several times slower here
-    demos = get_demos(spec, n, seed)
     cfg, train_cfg = StreamConfig(), TrainConfig(steps=steps, seed=seed)
-    with Progress() as bar:
-        for choice in choices:
-            job = bar.add_task(f"skill {choice.skill} {choice.frame}", total=steps)
-            _, cached = get_stream(demos, choice, cfg, train_cfg,
-                                   progress=lambda done, loss, job=job: bar.update(job, completed=done))
-            bar.update(job, completed=steps, description=f"skill {choice.skill} {choice.frame}"
-                       + (" (cached)" if cached else ""))
+    try:  # every cached demo set and checkpoint is verified against its SHA-256 first
+        demos = get_demos(spec, n, seed)
+        with Progress() as bar:
+            for choice in choices:
+                job = bar.add_task(f"skill {choice.skill} {choice.frame}", total=steps)
+                _, cached = get_stream(demos, choice, cfg, train_cfg,
+                                       progress=lambda done, loss, job=job: bar.update(job, completed=done))
+                bar.update(job, completed=steps, description=f"skill {choice.skill} {choice.frame}"
+                           + (" (cached)" if cached else ""))
+    except (DemoFileError, CheckpointError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     for choice in choices:
         typer.echo(str(stream_path(demos, choice, cfg, train_cfg)))
 
@@ -299,7 +306,10 @@ def report(
     ablation deltas and data scaling. Works on a partial run; missing and failed cells
     are marked.
     """
+    from msgbench.checksum import ChecksumError
     from msgbench.report.build import write_report
+    from msgbench.report.tables import Results, commit_lines
+    from msgbench.suite.plan import make_plan
 
     names = [suite] if suite else sorted(p.parent.name for p in results.glob("*/suite.json"))
     if not names:
@@ -307,8 +317,13 @@ def report(
         raise typer.Exit(2)
     for name in names:
         s = _suite_or_exit(name, results, prefer_run=True)  # what was run, with its subset
-        md, html = write_report(s, results / s.name, out)
+        try:  # every cell read is verified against its SHA256SUMS
+            md, html = write_report(s, results / s.name, out)
+        except ChecksumError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
         typer.echo(f"{md}\n{html}")
+        typer.echo(f"{s.name}: numbers from " + "; ".join(commit_lines(Results(make_plan(s), results / s.name))))
 
 
 @list_app.command("methods")
@@ -366,6 +381,16 @@ def version() -> None:
     typer.echo(importlib.metadata.version("msgbench"))
 
 
+def _verify_traces(paths: list[Path]) -> None:
+    """Check each trace (and its .rrd) against the SHA256SUMS of the cell that holds it."""
+    from msgbench.checksum import verify_member
+
+    for p in paths:
+        for f in (p, p.with_suffix(".rrd")):
+            if f.is_file():
+                verify_member(f, "`msgbench run` with the suite that wrote it records the cell again")
+
+
 @app.command()
 def view(
     path: str = typer.Argument(..., help="an episode (.rrd or its .npz), a cell folder, or a suite's results folder"),
@@ -378,11 +403,14 @@ def view(
     """
     import time
 
+    from msgbench.checksum import ChecksumError
+    from msgbench.viz.trace import find_traces
     from msgbench.viz.viewer import serve
 
     try:
+        _verify_traces(find_traces(Path(path)))
         viewer = serve(path, host=host, port=port)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ChecksumError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"{len(viewer.episodes)} episode(s): {viewer.url}  (Ctrl-C to stop)")

@@ -233,5 +233,5 @@ def test_corrupt_and_mismatched_checkpoints_give_clear_errors(tmp_path):
         load_stream(tmp_path / "missing.safetensors")
     from safetensors.torch import save_file
     save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
-    with pytest.raises(CheckpointError, match="not a msgbench stream checkpoint"):
-        load_stream(tmp_path / "other.safetensors")
+    with pytest.raises(CheckpointError, match="other.safetensors: carries no msgbench_sha256"):
+        load_stream(tmp_path / "other.safetensors")  # not a msgbench checkpoint: it cannot be verified

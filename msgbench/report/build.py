@@ -17,13 +17,16 @@ from msgbench.report import plots
 from msgbench.report.tables import (
     Results,
     ablation_table,
+    commit_lines,
     composer_weighting_table,
     frame_error_table,
     main_table,
     problem_cells,
+    provenance_warning,
     scaling_data,
     transfer_table,
 )
+from msgbench.run.results import retry_counts
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Suite
 
@@ -60,9 +63,17 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         "averages over tasks (Wilson where every episode agrees) and for deltas; ± is the std over seeds "
         "where there are several. "
         "`*` marks an entry with failed or missing cells, `–` one with no finished cell.")
+    intro += "\n- code: " + "; ".join(commit_lines(r))
+    retries = retry_counts(r.suite_dir)
+    if retries:
+        intro += (f"\n- retries: {sum(retries.values())} tasks retried ("
+                  + ", ".join(f"{n} {k}" for k, n in sorted(retries.items())) + "; errors in events.jsonl)")
     out = [("Run", intro, [])]
     for n in r.demo_counts:
         body = markdown_table(main_table(r, n), "method")
+        warning = provenance_warning(r, n)
+        if warning:
+            body = warning + "\n\n" + body
         out.append((f"Methods x tasks ({n} demos)", body, [plots.success_bars(r, n, figdir / f"success_{n}.png")]))
         cw = composer_weighting_table(r, n)
         if cw is not None:

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
-from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
+from msgbench.run.results import DONE, FAILED, cell_dir, collect_table, verify_cell
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 
@@ -66,6 +66,7 @@ class Results:
         self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
+                verify_cell(suite_dir, key, plan.suite.name)  # ChecksumError names a damaged file
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:
@@ -242,3 +243,43 @@ def problem_cells(r: Results) -> pd.DataFrame:
     err = t["error"].fillna("").map(lambda e: (e.strip().splitlines() or [""])[-1][:160])
     return pd.DataFrame({"task": t["task"], "demos": t["demos"], "seed": t["seed"], "method": t["method"],
                          "status": t["status"], "error": err})
+
+
+def _commits(df: pd.DataFrame) -> dict[str, int]:
+    """Done cells per code state (``abc1234``, ``abc1234+dirty``, ``unknown``), most first."""
+    from msgbench.provenance import short
+
+    done = df[df["status"] == DONE]
+    counts: dict[str, int] = {}
+    for commit, dirty in zip(done["commit"], done["dirty"]):
+        label = short(commit if isinstance(commit, str) else None, bool(dirty) if dirty is not None else None)
+        counts[label] = counts.get(label, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
+def commit_lines(r: Results) -> list[str]:
+    """The commits behind the finished cells, with their counts (for the report and the CLI)."""
+    counts = _commits(r.table)
+    if not counts:
+        return ["no finished cells"]
+    return [f"commit {label} ({n} cell{'s' if n != 1 else ''})" if label != "unknown"
+            else f"unknown commit ({n} cell{'s' if n != 1 else ''}: no git checkout, or written before provenance)"
+            for label, n in counts.items()]
+
+
+def provenance_warning(r: Results, demos: int | None = None) -> str | None:
+    """A warning for a table whose finished cells come from more than one commit (an
+    unknown one counts as one) or from a dirty tree; None when they share one clean state."""
+    df = r.table if demos is None else r.table[r.table["demos"] == demos]
+    counts = _commits(df)
+    commits = {c.removesuffix("+dirty") for c in counts}
+    dirty = any(c.endswith("+dirty") for c in counts)
+    if len(commits) <= 1 and not dirty:
+        return None
+    why = []
+    if len(commits) > 1:
+        why.append(f"from {len(commits)} commits")
+    if dirty:
+        why.append("from a dirty tree (uncommitted changes)")
+    return ("**Mixed provenance**: this table's cells come " + " and ".join(why) + ": "
+            + ", ".join(f"{c} x{n}" for c, n in counts.items()) + ".")

@@ -5,32 +5,58 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from msgbench.run.results import DONE, FAILED, MISSING, cell_status
-from msgbench.suite.plan import Plan, StreamJob, make_plan
+from msgbench.checksum import ChecksumError, verify_folder
+from msgbench.run.results import CORRUPT, DONE, FAILED, MISSING, cell_status, retry_counts
+from msgbench.suite.plan import DemoJob, Plan, StreamJob, make_plan
 from msgbench.suite.schema import Suite
 
 
+def demos_cached(job: DemoJob, cache: Path | None = None) -> bool:
+    """Whether the demo set is in the cache, whole and matching its SHA256SUMS."""
+    path = job.path(cache)
+    if not (path / "manifest.json").is_file():
+        return False
+    try:
+        verify_folder(path, "")
+    except (ChecksumError, OSError):
+        return False
+    return True
+
+
+def _checkpoint_sound(path: Path) -> bool:
+    from msgbench.policy.checkpoint import CheckpointError, verify_checkpoint
+
+    try:
+        verify_checkpoint(path.read_bytes(), path)
+    except (CheckpointError, OSError):
+        return False
+    return True
+
+
 def stream_cached(job: StreamJob, cache: Path | None = None) -> bool:
-    """Whether the stream's checkpoint is in the cache (an epoch budget needs the demos
-    to resolve its step count: without them it counts as not cached)."""
+    """Whether the stream's checkpoint is in the cache and matches its SHA-256 (an epoch
+    budget needs the demos to resolve its step count: without them it counts as not cached)."""
     if job.epochs is None:
-        return job.path(None, cache).is_file()
-    demo_path = job.demos.path(cache)
-    if not (demo_path / "manifest.json").is_file():
+        return _checkpoint_sound(job.path(None, cache))
+    if not demos_cached(job.demos, cache):
         return False
     from msgbench.data.demos import load_demo_set
     from msgbench.run.stages import n_samples
 
-    return job.path(n_samples(job, load_demo_set(demo_path)), cache).is_file()
+    return _checkpoint_sound(job.path(n_samples(job, load_demo_set(job.demos.path(cache))), cache))
 
 
 def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None) -> dict[str, Any]:
+    """What a run would do now: cells not done (missing, failed or corrupt), the demo sets
+    and streams not in the cache (or damaged there), and their episodes."""
     plan = make_plan(suite)
     todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
     streams = {j.id: j for c in todo for s in c.streams for j in s}
+    demos = {c.demos.key: c.demos for c in todo}
     return dict(cells=len(plan.cells), cells_done=len(plan.cells) - len(todo),
                 streams=len(plan.stream_jobs),
                 streams_to_train=sum(not stream_cached(j, cache) for j in streams.values()),
+                demos_to_record=sum(not demos_cached(j, cache) for j in demos.values()),
                 episodes=sum(len(c.eval_seeds) for c in todo))
 
 
@@ -42,24 +68,29 @@ def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:
 
     from msgbench.run.results import cell_dir
 
-    counts = {DONE: 0, FAILED: 0, MISSING: 0}
+    counts = {DONE: 0, FAILED: 0, MISSING: 0, CORRUPT: 0}
     tasks = list(dict.fromkeys(c.task.name for c in plan.cells))
     cells: dict[tuple[str, str], list[str]] = {}
     for c in plan.cells:
         st = cell_status(suite_dir, c.key)
         counts[st] += 1
-        text = {"failed": "[red]failed[/red]", "missing": "-"}.get(st)
+        text = {FAILED: "[red]failed[/red]", MISSING: "-", CORRUPT: "[red]corrupt[/red]"}.get(st)
         if st == DONE:
             m = json.loads((cell_dir(suite_dir, c.key) / "metrics.json").read_text())
             text = f"{m['successes']}/{m['episodes']}"
         cells.setdefault((c.method.label(), c.task.name), []).append(text)
+    corrupt = f", {counts[CORRUPT]} corrupt (run redoes them)" if counts[CORRUPT] else ""
     table = Table(title=f"{plan.suite.name}: {counts[DONE]} done, {counts[FAILED]} failed, "
-                        f"{counts[MISSING]} to run (of {len(plan.cells)} cells)")
+                        f"{counts[MISSING]} to run{corrupt} (of {len(plan.cells)} cells)")
     table.add_column("method")
     for t in tasks:
         table.add_column(t, overflow="fold")
     for label in dict.fromkeys(c.method.label() for c in plan.cells):
         table.add_row(label, *[" ".join(cells.get((label, t), [])) for t in tasks])
     console.print(table)
+    retries = retry_counts(suite_dir)
+    if retries:
+        kinds = ", ".join(f"{n} {kind}" for kind, n in sorted(retries.items()))
+        console.print(f"retries: {sum(retries.values())} ({kinds}); each with its error in {suite_dir}/events.jsonl")
     return counts
 
