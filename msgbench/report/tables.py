@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
-from msgbench.run.results import DONE, FAILED, cell_dir, collect_table, verify_cell
+from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 
@@ -60,13 +60,12 @@ class Results:
 
     def __init__(self, plan: Plan, suite_dir: Path):
         self.plan, self.suite_dir = plan, Path(suite_dir)
-        self.table = collect_table(suite_dir, plan)
+        self.table = collect_table(suite_dir, plan)  # every cell verified: ChecksumError names a damaged file
         self.methods = {c.method.label(): c.method for c in plan.cells}
         self.episodes: dict[str, np.ndarray] = {}
         self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
-                verify_cell(suite_dir, key, plan.suite.name)  # ChecksumError names a damaged file
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:

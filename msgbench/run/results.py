@@ -120,19 +120,25 @@ def retry_counts(suite_dir: Path) -> dict[str, int]:
     return out
 
 
-def collect_table(suite_dir: Path, plan: Plan | None = None):
+def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True):
     """One row per cell of the folder (and, given the plan, a 'missing' row for each cell
-    not yet run). Works on a partial run."""
+    not yet run). Works on a partial run. ``verify``: check each cell folder read against
+    its SHA256SUMS first (ChecksumError names a damaged file)."""
     import pandas as pd
 
     rows, seen = [], set()
+    keys = {c.key for c in plan.cells} if plan else None
     for d in sorted((Path(suite_dir) / "cells").glob("*/")):
+        if keys is not None and d.name not in keys:
+            continue  # another configuration's cell (older code versions, other options)
         for name in ("metrics.json", "failed.json"):
             if (d / name).is_file():
+                if verify:
+                    verify_cell(suite_dir, d.name, plan.suite.name if plan else None)
                 rec = json.loads((d / name).read_text())
                 git = (rec.pop("provenance", None) or {}).get("git") or {}
                 rec["commit"], rec["dirty"] = git.get("commit"), git.get("dirty")
-                if plan is None or rec["key"] in {c.key for c in plan.cells}:
+                if keys is None or rec["key"] in keys:
                     rows.append(rec)
                     seen.add(rec["key"])
                 break

@@ -370,7 +370,8 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
         raise
     finally:
         ray.shutdown()
-        collect_table(suite_dir, plan).to_parquet(suite_dir / "table.parquet", index=False)
+        # the cells were verified at the start or just written
+        collect_table(suite_dir, plan, verify=False).to_parquet(suite_dir / "table.parquet", index=False)
     seconds = time.time() - t0
     log("run_end", plan.suite.name, done=done, failed=failed, seconds=seconds)
     _write_suite_json(plan, suite_dir, dict(prov, run=dict(run_info, finished=time.time(), seconds=seconds,
