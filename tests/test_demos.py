@@ -61,22 +61,62 @@ def test_recording_is_deterministic(pick_demos, tmp_path):
     assert np.array_equal(fresh.demos[0].actions, pick_demos.demos[0].actions)
 
 
-@pytest.mark.parametrize("damage", ["truncate", "no_manifest", "bad_json"])
+@pytest.mark.parametrize("damage", ["truncate", "h5_4kb", "json_bytes", "manifest_value", "no_sums",
+                                    "no_manifest", "bad_json"])
 def test_corrupt_demo_set_gives_a_clear_error(pick_demos, tmp_path, damage):
     copy = tmp_path / "set"
     shutil.copytree(pick_demos.path, copy)
+    h5, js, manifest = copy / "trajectories.h5", copy / "trajectories.json", copy / "manifest.json"
     if damage == "truncate":
-        h5 = copy / "trajectories.h5"
         h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
-        match = "trajectories.h5: truncated or corrupt"
+        match = "trajectories.h5: damaged"
+    elif damage == "h5_4kb":  # 4 kB overwritten in the middle: the file still opens
+        blob = h5.read_bytes()
+        mid = len(blob) // 2
+        h5.write_bytes(blob[:mid] + bytes(4096) + blob[mid + 4096:])
+        match = "trajectories.h5: damaged"
+    elif damage == "json_bytes":
+        js.write_text(js.read_text().replace('"success": true', '"success": fals', 1))
+        match = "trajectories.json: damaged"
+    elif damage == "manifest_value":  # still valid JSON, with another number in it
+        text = manifest.read_text()
+        manifest.write_text(text.replace('"success_rate": 1.0', '"success_rate": 0.5'))
+        assert manifest.read_text() != text
+        match = "manifest.json: damaged"
+    elif damage == "no_sums":
+        (copy / "SHA256SUMS").unlink()
+        match = "SHA256SUMS: missing"
     elif damage == "no_manifest":
-        (copy / "manifest.json").unlink()
+        manifest.unlink()
         match = "manifest.json: missing"
     else:
-        (copy / "manifest.json").write_text("{not json")
-        match = "manifest.json: not valid JSON"
-    with pytest.raises(DemoFileError, match=match):
+        manifest.write_text("{not json")
+        match = "manifest.json: damaged"
+    with pytest.raises(DemoFileError, match=match) as e:
         load_demo_set(copy)
+    assert "delete" in str(e.value).lower() and "rerun" in str(e.value)
+
+
+def test_node_copy_of_demos_is_replaced_unless_it_is_the_one_sent(pick_demos, tmp_path, monkeypatch):
+    """A worker's node-local copy is used only while it matches the bytes sent to it."""
+    from msgbench.run.artefacts import pack_folder
+    from msgbench.run.stages import local_demos
+    from msgbench.suite.plan import DemoJob
+    from msgbench.suite.schema import TaskEntry
+
+    monkeypatch.setenv("MSGBENCH_NODE_CACHE", str(tmp_path / "node"))
+    job = DemoJob(TaskEntry(name="PickCube"), 3, 0)
+    assert job.key == pick_demos.key
+    files = pack_folder(pick_demos.path)
+    node = job.path(tmp_path / "node")
+    assert local_demos(job, files).path == node
+    h5 = node / "trajectories.h5"
+    h5.write_bytes(h5.read_bytes()[:-4096] + bytes(4096))  # damaged in place, manifest untouched
+    ds = local_demos(job, files)
+    assert h5.read_bytes() == files["trajectories.h5"] and len(ds) == 3
+    before = h5.stat().st_mtime_ns
+    local_demos(job, files)  # the right copy: reused
+    assert h5.stat().st_mtime_ns == before
 
 
 def test_expert_skill_labels_and_gripper_fallback_agree_on_a_known_demo(pick_demos):

@@ -61,6 +61,29 @@ MALFORMED = {
                                  ["variations", "variation 'odd'", "clutter"]),
     "unknown frame source": (GOOD + "  - {baseline: global, frames: orb}\n", ["methods[2].frames", "'sift'"]),
     "not a mapping": ("- a\n- b\n", ["a suite is a mapping"]),
+    "a key given twice": (GOOD + "demos: [3]\n", ["s.yaml:7:", "demos: given twice", "first on line 3"]),
+    "a nested key given twice": (GOOD + "eval: {episodes: 3,\n  episodes: 4}\n",
+                                 ["s.yaml:8:", "eval.episodes: given twice", "first on line 7"]),
+    "demo seeds overlap the evaluation seeds": (
+        GOOD.replace("[5]", "[20]") + "demo_seed: 9990\n",
+        ["s.yaml:7:", "demo_seed", "9990..10049", "overlaps the test seeds 10000..10029", "demo_seed <= 9940"]),
+    "demo seeds overlap the validation seeds": (
+        GOOD + "demo_seed: 5002\neval: {split: val, episodes: 5}\n", ["demo_seed", "val seeds 5000..5004"]),
+    "exec_horizon above the model horizon": (
+        GOOD + "model: {horizon: 8}\neval: {exec_horizon: 9}\n",
+        ["s.yaml:8:", "eval.exec_horizon", "model predicts 8", "at most 8"]),
+    "a joint controller": (
+        GOOD.replace("[PickCube]", "[{name: PickCube, env_kwargs: {control_mode: pd_joint_pos}}]"),
+        ["s.yaml:2:", "tasks[0].env_kwargs.control_mode", "must be 'pd_ee_pose'", "'pd_joint_pos'"]),
+    "another obs mode": (
+        GOOD.replace("[PickCube]", "[PickCube, {name: StackCube, env_kwargs: {obs_mode: rgbd}}]"),
+        ["tasks[1].env_kwargs.obs_mode", "must be 'state'", "'rgbd'"]),
+    "another robot": (
+        GOOD.replace("tasks: [PickCube]", "tasks:\n  - name: PickCube\n    env_kwargs:\n      robot_uids: fetch"),
+        ["s.yaml:5:", "tasks[0].env_kwargs.robot_uids", "must be 'panda'", "Panda"]),
+    "a step budget in env_kwargs": (
+        GOOD.replace("[PickCube]", "[{name: PickCube, env_kwargs: {max_episode_steps: 10}}]"),
+        ["tasks[0].env_kwargs.max_episode_steps", "msgbench sets max_episode_steps itself", "eval.max_steps"]),
 }
 
 
@@ -82,6 +105,46 @@ def test_validate_exits_2_without_traceback(tmp_path):
     assert result.exit_code == 2
     out = result.output + (result.stderr if result.stderr_bytes is not None else "")
     assert "methods[1].weighting" in out and "Traceback" not in out
+
+
+UNREADABLE = {
+    "not UTF-8": (lambda p: p.write_bytes(GOOD.encode() + b"description: caf\xe9\n"),
+                  [":7:", "not UTF-8 text (byte 0xe9 at column 17)", "save the file as UTF-8"]),
+    "a folder": (lambda p: p.mkdir(), ["is a folder, not a suite file"]),
+    "over 1 MB": (lambda p: p.write_text(GOOD + "description: " + "x" * (1 << 20) + "\n"),
+                  ["bytes; a suite file is at most 1048576 bytes (1 MB)"]),
+}
+
+
+@pytest.mark.parametrize("case", list(UNREADABLE))
+@pytest.mark.parametrize("via_extends", [False, True])
+def test_unreadable_suite_files_exit_2_with_the_file(tmp_path, case, via_extends):
+    make, expected = UNREADABLE[case]
+    bad = tmp_path / "bad.yaml"
+    make(bad)
+    path = write(tmp_path, "extends: bad.yaml\nname: c\n", "c.yaml") if via_extends else bad
+    result = CliRunner().invoke(app, ["validate", str(path)])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and str(bad) in result.output
+    for part in expected:
+        assert part in result.output, f"{case}: {part!r} not in {result.output!r}"
+
+
+@pytest.mark.parametrize("cuda", [False, True])
+def test_physx_cuda_needs_cuda(tmp_path, monkeypatch, cuda):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    path = write(tmp_path, GOOD.replace("[PickCube]", "[{name: PickCube, env_kwargs: {sim_backend: physx_cuda}}]"))
+    result = CliRunner().invoke(app, ["validate", str(path), "--json", "--results", str(tmp_path / "r")])
+    if cuda:
+        assert result.exit_code == 0, result.output
+    else:
+        assert result.exit_code == 2 and "Traceback" not in result.output
+        assert "s.yaml:2: tasks[0].env_kwargs.sim_backend" in result.output and "no CUDA device" in result.output
+    ok = write(tmp_path, GOOD.replace("[PickCube]", "[{name: PickCube, env_kwargs: {sim_backend: physx_cpu}}]"),
+               "ok.yaml")
+    assert load_suite(ok).tasks[0].env_kwargs == {"sim_backend": "physx_cpu"}
 
 
 def test_validate_json_counts(tmp_path):
