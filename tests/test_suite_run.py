@@ -1,5 +1,7 @@
 """A real suite end to end on Ray: kill -9 mid-run and resume, results layout, stream
-sharing from the cache records, a failing cell, the report, and a separate Ray head."""
+sharing from the cache records, a failing cell (and its logged retry), the report, a
+separate Ray head, provenance records, code version bumps, and damaged artefacts in the
+driver's cache, the workers' node-local cache and the results."""
 
 import json
 import os
@@ -13,6 +15,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from msgbench.checksum import verify_folder
 from msgbench.run.results import read_events
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
@@ -103,6 +106,9 @@ def test_results_layout_and_episodes(ci_run):
         assert metrics["ci95"][0] <= metrics["success"] <= metrics["ci95"][1]
         assert spec["key"] == cell.name == metrics["key"]
         assert len(list((cell / "traces").glob("*.rrd"))) == 1  # the suite traces the first episode
+        verify_folder(cell, "")  # SHA256SUMS lists every file, traces included
+        assert {"metrics.json", "episodes.parquet", "spec.json"} <= set(
+            line.split("  ", 1)[1] for line in (cell / "SHA256SUMS").read_text().splitlines())
     table = pd.read_parquet(d / "table.parquet")
     assert len(table) == 4 and set(table["status"]) == {"done"}
     assert set(table["method"]) == {"object_frame", "msg:ensemble:exponential", "msg:flow:logvar_2d",
@@ -124,6 +130,47 @@ def test_each_stream_trained_once_and_shared(ci_run):
     assert cached >= set(trained)  # the resumed run reused what the killed one trained
     paths = {e["path"] for e in events if e["event"] == "stream_trained"}
     assert all(Path(p).is_file() and str(ci_run["cache"]) in p for p in paths)
+
+
+def _check_provenance(p):
+    assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
+    for name in ("msgbench", "torch", "mani-skill", "sapien", "numpy"):
+        assert p["packages"][name], name
+    assert p["machine"]["cpu"] and p["machine"]["cores"] >= 1 and "gpu" in p["machine"]
+    assert set(p["code_versions"]) == {"demo", "train", "eval"}
+
+
+def test_provenance_in_suite_json_and_metrics(ci_run):
+    d = ci_run["dir"]
+    prov = json.loads((d / "suite.json").read_text())["provenance"]
+    _check_provenance(prov)
+    run = prov["run"]
+    assert run["seconds"] > 0 and run["finished"] > run["started"] and run["id"] == ci_run["after"][-1]["run"]
+    for cell in (d / "cells").iterdir():
+        p = json.loads((cell / "metrics.json").read_text())["provenance"]
+        _check_provenance(p)
+        assert p["worker"]["machine"]["cpu"] and p["worker"]["packages"]["torch"]  # where the episodes ran
+        wall = p["wall"]
+        assert wall["finished"] > wall["started"] and 0 < wall["eval_seconds"] <= wall["waited"] + 1
+        assert wall["attempts"] == 1
+
+
+@pytest.mark.parametrize("bump, redo", [("EVAL_VERSION", dict(cells_done=0, streams_to_train=0, demos_to_record=0)),
+                                        ("TRAIN_VERSION", dict(cells_done=0, streams_to_train=4, demos_to_record=0)),
+                                        ("DEMO_VERSION", dict(cells_done=0, streams_to_train=4, demos_to_record=1))])
+def test_a_version_bump_redoes_exactly_the_dependent_work(ci_run, monkeypatch, bump, redo):
+    """What a run would redo, read from the finished run's real cache and results by the
+    checks the runner makes: a bumped stage and everything downstream of it, nothing else."""
+    from msgbench import versions
+    from msgbench.run.status import work_left
+    from msgbench.suite import load_suite
+
+    suite = load_suite(REPO / "suites" / "ci.yaml")
+    assert work_left(suite, ci_run["dir"], ci_run["cache"]) == dict(
+        cells=4, cells_done=4, streams=4, streams_to_train=0, demos_to_record=0, episodes=0)
+    monkeypatch.setattr(versions, bump, getattr(versions, bump) + 1)
+    left = work_left(suite, ci_run["dir"], ci_run["cache"])
+    assert {k: left[k] for k in redo} == redo and left["episodes"] == 8
 
 
 def test_status_reads_the_files(ci_run):
@@ -148,12 +195,13 @@ def test_report_structure(ci_run, tmp_path):
 
 
 def test_failing_cell_is_recorded_and_the_suite_completes(ci_run, tmp_path):
-    """A real bad option: a robot ManiSkill does not have. Its task's demos fail (after
-    a retry); its cells are recorded as failed with the error; the other task completes."""
+    """A real bad option: a gym.make kwarg ManiSkill does not take. Its task's demos fail
+    (after a retry, logged with its error); its cells are recorded as failed with the error;
+    the other task completes; status and the report count the retry."""
     suite = tmp_path / "bad.yaml"
     suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
 name: bad
-tasks: [PickCube, {{name: PushCube, env_kwargs: {{robot_uids: no_such_robot}}}}]
+tasks: [PickCube, {{name: PushCube, env_kwargs: {{no_such_option: 1}}}}]
 methods: [object_frame]
 traces: {{episodes: 0}}
 """)
@@ -164,13 +212,19 @@ traces: {{episodes: 0}}
     assert table.loc["PushCube", "status"] == "failed"
     failed = next((tmp_path / "bad" / "cells").glob("*/failed.json"))
     rec = json.loads(failed.read_text())
-    assert "no_such_robot" in rec["error"] and 'File "' in rec["error"]  # the error and its traceback
+    assert "no_such_option" in rec["error"] and 'File "' in rec["error"]  # the error and its traceback
     assert "\x1b[" not in rec["error"]
     events = read_events(tmp_path / "bad")
     assert any(e["event"] == "demos_failed" for e in events)
+    retries = [e for e in events if e["event"] == "retry"]
+    assert len(retries) == 1 and retries[0]["kind"] == "demos" and retries[0]["attempt"] == 1
+    assert "no_such_option" in retries[0]["error"]
+    status = _run(["status", str(suite), "--results", str(tmp_path)], ci_run["cache"])
+    assert "retries: 1 (1 demos)" in status.stdout
     _run(["report", "bad", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])
     md = (tmp_path / "rep" / "bad.md").read_text()
     assert "## Failed and missing cells" in md and "failed" in md
+    assert "- retries: 1 tasks retried (1 demos" in md
 
 
 def _free_port() -> int:
@@ -253,3 +307,78 @@ traces: {{episodes: 0}}
     md = (tmp_path / "rep" / "transfer.md").read_text()
     assert "## Transfer: PickCube (3 demos)" in md and "| method | default | clutter |" in md
     assert "## Frame estimation error" in md and "PickCube (sift)" in md
+
+
+def _overwrite(path: Path, n: int = 4096) -> None:
+    """``n`` bytes in the middle of the file inverted, its length kept."""
+    blob = path.read_bytes()
+    at = max(0, len(blob) // 2 - n // 2)
+    n = min(n, len(blob) - at)
+    path.write_bytes(blob[:at] + bytes(b ^ 0xFF for b in blob[at:at + n]) + blob[at + n:])
+
+
+def test_view_verifies_the_traces(ci_run, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from msgbench.cli import _verify_traces, app
+    from msgbench.viz.trace import find_traces
+
+    src = next(c for c in (ci_run["dir"] / "cells").iterdir())
+    cell = tmp_path / "cells" / src.name
+    shutil.copytree(src, cell)
+    _verify_traces(find_traces(cell))  # sound: no error
+    npz = next((cell / "traces").glob("*.npz"))
+    _overwrite(npz, 64)
+    result = CliRunner().invoke(app, ["view", str(cell), "--port", "0"])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert f"{npz.name}: damaged" in result.output
+
+
+def test_damaged_artefacts_are_rebuilt_and_never_reused(ci_run, tmp_path):
+    """Last in this file (it rebuilds what it damages): 4 kB overwritten in the driver's
+    cached demo set and in one cached stream, in a cell's episodes, and in node-local copies
+    of the demos and of another stream. The rerun logs each damaged entry with its file,
+    records the demos again, retrains that one stream, evaluates that one cell again, and
+    the workers replace their damaged copies with the bytes sent to them."""
+    import shutil
+
+    cache, d = ci_run["cache"], ci_run["dir"]
+    table = pd.read_parquet(d / "table.parquet")
+    key = table[table["method"] == "msg:ensemble:exponential"]["key"].iloc[0]  # uses all 4 streams
+    streams = sorted({Path(e["path"]) for e in ci_run["after"] if e["event"] == "stream_trained"})
+    assert len(streams) == 4
+    from msgbench.suite import load_suite
+    from msgbench.suite.plan import make_plan
+
+    (demo_job,) = make_plan(load_suite(REPO / "suites" / "ci.yaml")).demo_jobs.values()
+    demo_dir = demo_job.path(cache)
+    node = tmp_path / "node"  # the workers' node-local cache: a copy of the driver's, then damaged
+    shutil.copytree(cache / "demos", node / "demos")
+    shutil.copytree(cache / "streams", node / "streams")
+    _overwrite(demo_dir / "trajectories.h5")
+    _overwrite(streams[0])
+    _overwrite(d / "cells" / key / "episodes.parquet", 64)
+    _overwrite(node / "demos" / "PickCube" / demo_dir.name / "trajectories.h5")
+    _overwrite(node / "streams" / "PickCube" / streams[1].name)
+    env = {**_env(cache), "MSGBENCH_NODE_CACHE": str(node)}
+    proc = subprocess.run([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(ci_run["results"]), "--no-progress"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    events = read_events(d)
+    last = [e for e in events if e["run"] == events[-1]["run"]]
+    by = lambda kind: [e for e in last if e["event"] == kind]  # noqa: E731
+    assert [e["path"] for e in by("demos_corrupt")] == [str(demo_dir)]
+    assert "trajectories.h5: damaged" in by("demos_corrupt")[0]["error"]
+    assert [e["path"] for e in by("stream_corrupt")] == [str(streams[0])]
+    assert "damaged" in by("stream_corrupt")[0]["error"]
+    assert [e["key"] for e in by("cell_corrupt")] == [key] and "episodes.parquet: damaged" in by("cell_corrupt")[0]["error"]
+    assert len(by("demos_recorded")) == 1 and len(by("stream_trained")) == 1 and len(by("stream_cached")) == 3
+    assert [e["key"] for e in by("cell_done")] == [key] and not by("cell_failed") and not by("retry")
+    verify_folder(demo_dir, "")
+    verify_folder(d / "cells" / key, "")
+    # the workers replaced their damaged copies with the bytes sent to them
+    for name in ("trajectories.h5", "SHA256SUMS"):
+        assert (node / "demos" / "PickCube" / demo_dir.name / name).read_bytes() == (demo_dir / name).read_bytes()
+    assert (node / "streams" / "PickCube" / streams[1].name).read_bytes() == streams[1].read_bytes()
