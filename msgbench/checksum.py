@@ -15,14 +15,40 @@ Pure hashlib: no torch, no simulator.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
 SUMS_NAME = "SHA256SUMS"
 SEAL_KEY = "msgbench_sha256"
 _ZERO = "0" * 64
+
+
+_SPENT = [0.0, 0]  # seconds spent in this module's public functions by this process, and nesting depth
+
+
+def spent() -> float:
+    """Seconds this process has spent computing and checking checksums (reading the bytes
+    of files it checks included), for measuring their cost."""
+    return _SPENT[0]
+
+
+def _timed(fn):
+    @functools.wraps(fn)
+    def inner(*args, **kwargs):
+        if _SPENT[1]:
+            return fn(*args, **kwargs)
+        _SPENT[1] = 1
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _SPENT[0] += time.perf_counter() - t0
+            _SPENT[1] = 0
+    return inner
 
 
 class ChecksumError(RuntimeError):
@@ -34,6 +60,7 @@ def sha256(blob: bytes) -> str:
     return hashlib.sha256(blob).hexdigest()
 
 
+@_timed
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -43,6 +70,7 @@ def sha256_file(path: Path) -> str:
 
 
 # ------------------------------------------------------------------ folders
+@_timed
 def sums_text(files: Mapping[str, bytes]) -> bytes:
     """The ``SHA256SUMS`` of ``files`` (relative path -> bytes), in sha256sum's format."""
     lines = [f"{sha256(blob)}  {name}\n" for name, blob in sorted(files.items()) if name != SUMS_NAME]
@@ -59,6 +87,7 @@ def parse_sums(text: bytes, where: str) -> dict[str, str]:
     return out
 
 
+@_timed
 def seal(files: Mapping[str, bytes]) -> dict[str, bytes]:
     """``files`` plus their ``SHA256SUMS``."""
     out = {k: v for k, v in files.items() if k != SUMS_NAME}
@@ -66,6 +95,7 @@ def seal(files: Mapping[str, bytes]) -> dict[str, bytes]:
     return out
 
 
+@_timed
 def verify_files(files: Mapping[str, bytes], where: Path | str, fix: str) -> None:
     """Check a folder's files held in memory (as :func:`msgbench.run.artefacts.pack_folder`
     gives them) against the ``SHA256SUMS`` among them. ``where`` names the folder in
@@ -89,6 +119,7 @@ def verify_files(files: Mapping[str, bytes], where: Path | str, fix: str) -> Non
         raise ChecksumError(f"{where / extra[0]}: not listed in {where / SUMS_NAME}; {fix}")
 
 
+@_timed
 def verify_folder(path: Path, fix: str) -> None:
     """Check every file of the folder ``path`` against its ``SHA256SUMS``."""
     path = Path(path)
@@ -108,6 +139,7 @@ def sealing_folder(path: Path, levels: int = 4) -> Path | None:
     return None
 
 
+@_timed
 def verify_member(path: Path, fix: str) -> bool:
     """Check one file against the SHA256SUMS of the folder artefact it belongs to. Returns
     False if no enclosing folder has one (a file written outside any artefact)."""
@@ -150,12 +182,14 @@ def placeholder() -> dict[str, str]:
     return {SEAL_KEY: _ZERO}
 
 
+@_timed
 def seal_blob(blob: bytes) -> bytes:
     """A safetensors file written with :func:`placeholder` metadata, with its digest filled in."""
     n, _ = read_header(blob, "checkpoint")
     return _with_digest(blob, n, _ZERO, sha256(blob))
 
 
+@_timed
 def verify_blob(blob: bytes, where: Path | str, fix: str) -> str:
     """Check a self-sealed safetensors file's bytes; returns its digest.
 

@@ -146,6 +146,7 @@ def test_provenance_in_suite_json_and_metrics(ci_run):
     _check_provenance(prov)
     run = prov["run"]
     assert run["seconds"] > 0 and run["finished"] > run["started"] and run["id"] == ci_run["after"][-1]["run"]
+    assert run["checksum_seconds"]["driver"] > 0 and run["checksum_seconds"]["workers"] > 0  # measured
     for cell in (d / "cells").iterdir():
         p = json.loads((cell / "metrics.json").read_text())["provenance"]
         _check_provenance(p)

@@ -14,6 +14,7 @@ so that each retry is logged (``retry``, with the error that caused it).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -22,7 +23,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from msgbench.checksum import ChecksumError, verify_files
+from msgbench.checksum import ChecksumError, spent, verify_files
 from msgbench.run.artefacts import pack_folder, write_file, write_folder
 from msgbench.run.results import (
     CORRUPT,
@@ -89,9 +90,10 @@ class _Driver:
         # Ray retries nothing itself: the driver does (``submit``), and logs each retry
         opts = dict(num_cpus=1, max_retries=0, retry_exceptions=False)
         # simulator stages get a fresh worker process each, so no simulator state leaks
-        self.record = ray.remote(max_calls=1, **opts)(stages.record_demos)
-        self.train = ray.remote(**opts)(stages.train_stream)
-        self.evaluate = ray.remote(max_calls=1, **opts)(_evaluate_flat)
+        self.record = ray.remote(max_calls=1, **opts)(_measured(stages.record_demos))
+        self.train = ray.remote(**opts)(_measured(stages.train_stream))
+        self.evaluate = ray.remote(max_calls=1, **opts)(_measured(_evaluate_flat))
+        self.checksum_seconds = 0.0  # the workers' time in msgbench.checksum, summed
         self.demo_ref: dict[str, Any] = {}
         self.stream_ref: dict[str, Any] = {}
         self.failed: dict[str, str] = {}  # demo key or stream id -> error
@@ -191,7 +193,8 @@ class _Driver:
 
         kind, ident, t0, attempt, call = self.pending.pop(ref)
         try:
-            out = self.ray.get(ref)
+            out, checksum_seconds = self.ray.get(ref)
+            self.checksum_seconds += checksum_seconds
             if kind == "demos":  # what arrives is checked before it is written
                 verify_files(out, self.plan.demo_jobs[ident].path(self.cache), "the task is run again")
             elif kind == "streams":
@@ -207,7 +210,8 @@ class _Driver:
         if kind == "demos":
             job = self.plan.demo_jobs[ident]
             write_folder(out, job.path(self.cache))
-            self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds)
+            self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds,
+                     checksum_seconds=checksum_seconds)
             self.demos_ready(ident, out)
         elif kind == "streams":
             blob, info = out
@@ -215,22 +219,36 @@ class _Driver:
             path = write_file(blob, self.stream_path(job))
             self.stream_ref[ident] = self.ray.put(blob)
             self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
-                     skill=job.choice.skill, frame=job.choice.frame, **info)
+                     skill=job.choice.skill, frame=job.choice.frame, checksum_seconds=checksum_seconds, **info)
         else:  # the worker's own time; ``waited`` adds the time queued behind other tasks
             prov = dict(self.provenance or {}, worker=out.pop("worker", None),
                         wall=dict(started=t0, finished=time.time(), eval_seconds=out.get("seconds"),
                                   waited=seconds, attempts=attempt + 1))
             m = write_cell(self.suite_dir, ident, out, out.get("seconds", seconds), prov)
             self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
-                     success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds)
+                     success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds,
+                     checksum_seconds=checksum_seconds)
         return kind, ident, None
+
+
+def _measured(fn):
+    """``fn`` returning ``(its result, seconds it spent in msgbench.checksum)``."""
+
+    @functools.wraps(fn)
+    def call(*args):
+        from msgbench.checksum import spent
+
+        before = spent()
+        out = fn(*args)
+        return out, spent() - before
+
+    return call
 
 
 def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
     """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
-    from msgbench.run.stages import evaluate_cell
-
     from msgbench.provenance import machine, packages
+    from msgbench.run.stages import evaluate_cell
 
     it = iter(stream_blobs)
     grouped = [[next(it) for _ in skill] for skill in cell.streams]
@@ -295,6 +313,7 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     suite_dir.mkdir(parents=True, exist_ok=True)
     log = EventLog(suite_dir, uuid.uuid4().hex[:8])
     t0 = time.time()
+    checksum_t0 = spent()
     prov = provenance()
     run_info = dict(id=log.run_id, started=t0, workers=workers, threads=threads, address=address)
     _write_suite_json(plan, suite_dir, dict(prov, run=run_info))
@@ -373,7 +392,8 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
         # the cells were verified at the start or just written
         collect_table(suite_dir, plan, verify=False).to_parquet(suite_dir / "table.parquet", index=False)
     seconds = time.time() - t0
-    log("run_end", plan.suite.name, done=done, failed=failed, seconds=seconds)
+    checksums = dict(driver=spent() - checksum_t0, workers=d.checksum_seconds if "d" in locals() else 0.0)
+    log("run_end", plan.suite.name, done=done, failed=failed, seconds=seconds, checksum_seconds=checksums)
     _write_suite_json(plan, suite_dir, dict(prov, run=dict(run_info, finished=time.time(), seconds=seconds,
-                                                           done=done, failed=failed)))
+                                                           done=done, failed=failed, checksum_seconds=checksums)))
     return RunSummary(len(plan.cells), done, failed, skipped, seconds, workers, threads)
