@@ -176,3 +176,25 @@ def test_skill_timeout_fires_and_is_recorded(pick_demos):
         assert int(ep.skill[8]) == 1  # moved on after 8 steps
     finally:
         env.close()
+
+
+def test_train_refuses_a_damaged_cached_checkpoint(pick_demos, demo_cache, monkeypatch):
+    """`msgbench train` reuses a cached stream only if its bytes match their SHA-256."""
+    from typer.testing import CliRunner
+
+    from msgbench.cli import app
+
+    monkeypatch.setenv("MSGBENCH_CACHE", str(demo_cache))
+    args = ["train", "PickCube", "-n", "3", "--seed", "0", "--streams", "object_frame", "--steps", "2"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    path = next(line for line in first.output.splitlines() if line.endswith(".safetensors"))
+    blob = open(path, "rb").read()
+    with open(path, "r+b") as f:  # 4 kB of weights overwritten in place
+        f.seek(len(blob) - 8192)
+        f.write(bytes(4096))
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "Traceback" not in again.output
+    assert f"{path}: damaged" in again.output and "delete" in again.output
+    with open(path, "wb") as f:  # restored for the other tests of this session
+        f.write(blob)
