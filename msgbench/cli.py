@@ -307,6 +307,7 @@ def report(
     are marked.
     """
     from msgbench.checksum import ChecksumError
+    from msgbench.policy.checkpoint import CheckpointError
     from msgbench.report.build import write_report
     from msgbench.report.tables import Results, commit_lines
     from msgbench.suite.plan import make_plan
@@ -317,9 +318,9 @@ def report(
         raise typer.Exit(2)
     for name in names:
         s = _suite_or_exit(name, results, prefer_run=True)  # what was run, with its subset
-        try:  # every cell read is verified against its SHA256SUMS
+        try:  # every cell and checkpoint read is verified against its SHA-256
             md, html = write_report(s, results / s.name, out)
-        except ChecksumError as e:
+        except (ChecksumError, CheckpointError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
         typer.echo(f"{md}\n{html}")

@@ -374,7 +374,8 @@ def test_damaged_artefacts_are_rebuilt_and_never_reused(ci_run, tmp_path):
     assert "trajectories.h5: damaged" in by("demos_corrupt")[0]["error"]
     assert [e["path"] for e in by("stream_corrupt")] == [str(streams[0])]
     assert "damaged" in by("stream_corrupt")[0]["error"]
-    assert [e["key"] for e in by("cell_corrupt")] == [key] and "episodes.parquet: damaged" in by("cell_corrupt")[0]["error"]
+    assert [e["key"] for e in by("cell_corrupt")] == [key]
+    assert "episodes.parquet: damaged" in by("cell_corrupt")[0]["error"]
     assert len(by("demos_recorded")) == 1 and len(by("stream_trained")) == 1 and len(by("stream_cached")) == 3
     assert [e["key"] for e in by("cell_done")] == [key] and not by("cell_failed") and not by("retry")
     verify_folder(demo_dir, "")
