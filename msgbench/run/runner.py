@@ -333,9 +333,9 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
                     skipped, progress)
     log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads,
         address=address)
-    _init_ray(workers, address)
     done = failed = 0
     try:
+        _init_ray(workers, address)  # inside: a Ctrl-C while Ray starts is recorded too
         with bar.bar:
             d = _Driver(plan, suite_dir, cache, threads, plan.suite.run.max_retries, log, bar,
                         list(streams.values()), prov)
