@@ -10,7 +10,8 @@ same validation seeds run serially (one env, B=1) and in batches of B, through t
 production policy builder (``run.stages.build_policy``, float64 streams) and the
 production loop (``tasks.rollout.run_episodes``). Timings include making and resetting
 the envs, as a cell pays them. In the same run the raw env is stepped with a fixed action
-(no policy), for the loop / raw env steps/s ratio. With ``--json`` the last line holds
+(no policy), for the loop / raw env steps/s ratio. What it measures also refreshes the
+rates that ``msgbench validate`` estimates from (``run.rates``), at each batch size. With ``--json`` the last line holds
 every figure, and the ratios ``speedup_<method>_b<B>`` (batched over serial episodes/s)
 and ``loop_over_raw_<method>_b<B>``.
 """
@@ -18,6 +19,7 @@ and ``loop_over_raw_<method>_b<B>``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
 import time
@@ -32,12 +34,14 @@ from msgbench.policy.baselines import baseline_streams, msg_streams
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
+from msgbench.run import rates
 from msgbench.run.stages import EVAL_DTYPE, build_policy
-from msgbench.suite.schema import Method
+from msgbench.suite.schema import Method, ModelOptions
 from msgbench.tasks.env import make_env, make_envs
 from msgbench.tasks.registry import get_task
-from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
+from msgbench.tasks.rollout import VAL_SEED_START, LoopTiming, RolloutConfig, run_episodes
 
+MODEL = ModelOptions()  # the suites' default network, which StreamConfig() trains
 METHODS = {
     "object_frame": dict(baseline="object_frame"),
     "ensemble": dict(composer="ensemble", weighting="exponential"),
@@ -54,7 +58,7 @@ def streams_for(spec, demos, method: Method, train: TrainConfig):
 def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
     """The cell's episodes in batches of ``batch`` (envs made once, reused by later batches)."""
     t0 = time.perf_counter()
-    envs, episodes = None, []
+    envs, episodes, timing = None, [], LoopTiming()
     try:
         for start in range(0, len(seeds), batch):
             part = seeds[start:start + batch]
@@ -62,14 +66,15 @@ def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
                 if envs is not None:
                     envs.close()
                 envs = make_envs(spec, len(part))
-            episodes += run_episodes(spec, envs, policy, part, cfg)
+            episodes += run_episodes(spec, envs, policy, part, cfg, timing=timing)
     finally:
         if envs is not None:
             envs.close()
     wall = time.perf_counter() - t0
     steps = sum(ep.steps for ep in episodes)
     return dict(seconds=wall, episodes_per_s=len(episodes) / wall, steps=steps, steps_per_s=steps / wall,
-                success=sum(ep.success for ep in episodes) / len(episodes))
+                success=sum(ep.success for ep in episodes) / len(episodes), episodes=episodes,
+                timing=dataclasses.asdict(timing))
 
 
 def main() -> None:
@@ -104,6 +109,8 @@ def main() -> None:
             serial = None
             for batch in [1, *[b for b in args.batches if b <= args.episodes]]:
                 r = run_cell(spec, policy, seeds, batch, cfg)
+                rates.record_cell(SimpleNamespace(task=SimpleNamespace(name=task), method=method), r, MODEL)
+                del r["episodes"]
                 serial = serial or r
                 r["loop_over_raw"] = r["steps_per_s"] / raw
                 r["speedup"] = r["episodes_per_s"] / serial["episodes_per_s"]

@@ -14,11 +14,28 @@ actions and a mask, and readers mapped over the sub-envs.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+import gc
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 
 Reader = Callable[..., torch.Tensor]  # env -> (n, 7) world poses of its n sub-scenes
+
+
+@contextlib.contextmanager
+def scene_builds() -> Iterator[None]:
+    """Around building ManiSkill scenes (making envs, ``reconfigure`` resets): ManiSkill
+    calls ``gc.collect()`` for every scene it builds, which scans every live Python object
+    and was 60 % of making an env. Freezing what is alive first limits those collections to
+    the new objects (measured: 0.34 -> 0.10 s an env, 0.29 -> 0.07 s a reconfigure, 10
+    StackCube envs). Unfrozen afterwards, so later collections see everything again."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 class CpuEnvs:
@@ -47,11 +64,12 @@ class CpuEnvs:
         """Reset env b with seeds[b]. An env that has run an episode is rebuilt (ManiSkill's
         ``reconfigure``): a plain reset keeps PhysX state of the last episode, and the same
         seed then gives another episode (measured: 2 of 8 PickCube episodes left a fresh
-        env's trajectory within 20 steps). A fresh scene costs about 0.3 s."""
+        env's trajectory within 20 steps). A fresh scene costs about 0.07 s (``scene_builds``)."""
         self._check(len(seeds), "seeds")
-        for env, seed in zip(self.envs, seeds):
-            stepped = bool(torch.as_tensor(env.unwrapped.elapsed_steps).reshape(-1)[0] > 0)
-            env.reset(seed=int(seed), options=dict(reconfigure=True) if stepped else None)
+        stepped = [bool(torch.as_tensor(env.unwrapped.elapsed_steps).reshape(-1)[0] > 0) for env in self.envs]
+        with scene_builds() if any(stepped) else contextlib.nullcontext():
+            for env, seed, used in zip(self.envs, seeds, stepped):
+                env.reset(seed=int(seed), options=dict(reconfigure=True) if used else None)
 
     def step(self, actions: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Step the active envs with actions (B, A) float32; active: (B,) bool.

@@ -70,7 +70,7 @@ def make_envs(spec: TaskSpec, n: int, *, render: bool = False, variation: dict |
     Raises:
         RuntimeError: ``physx_cuda`` was asked for and torch sees no CUDA device.
     """
-    from msgbench.tasks.batch import CpuEnvs, GpuEnvs
+    from msgbench.tasks.batch import CpuEnvs, GpuEnvs, scene_builds
 
     if n < 1:
         raise ValueError(f"make_envs needs n >= 1 envs, got {n}")
@@ -80,7 +80,8 @@ def make_envs(spec: TaskSpec, n: int, *, render: bool = False, variation: dict |
             raise RuntimeError(f"task {spec.name}: sim_backend 'physx_cuda' needs a CUDA GPU, and torch sees none "
                                f"(torch {torch.__version__}); use 'physx_cpu' on this machine")
         return GpuEnvs(make_env(spec, render=render, variation=variation, num_envs=n, **overrides))
-    return CpuEnvs([make_env(spec, render=render, variation=variation, **overrides) for _ in range(n)])
+    with scene_builds():
+        return CpuEnvs([make_env(spec, render=render, variation=variation, **overrides) for _ in range(n)])
 
 
 def actor(name: str) -> FrameReader:
