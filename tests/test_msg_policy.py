@@ -200,3 +200,68 @@ def test_vmap_evaluation_equals_the_loop():
     for a, b in zip(loop, vmap):
         assert a.shape == b.shape and torch.allclose(a, b, atol=1e-6)
     assert not torch.allclose(loop[0][..., 0, :], loop[0][..., 1, :])  # two different streams
+
+
+def test_each_particles_prior_is_centred_on_its_own_virtual_pose():
+    """As in training, where a pose prior is centred on the pose the stream is conditioned on:
+    particle k's prior mean is its virtual pose, in the stream's frame (model units)."""
+    from msgbench.compose.streams import from_stream_model
+
+    model = _stream("cube", 0)
+    ee, frames = _frames()
+    gen = torch.Generator().manual_seed(4)
+    virtual = g.make_pose(ee[:, None, :3] + 0.05 * torch.randn(1, 5, 3, dtype=DT, generator=gen),
+                          g.quat_mul(ee[:, None, 3:].expand(1, 5, 4), g.quat_exp(0.2 * torch.randn(1, 5, 3, dtype=DT,
+                                                                                                    generator=gen))))
+    virtual[:, 0] = ee  # the lead particle: the true pose
+    frame = frames["cube"]
+    local = g.to_local(virtual, frame[:, None])  # (1, 5, 7)
+    cond = model.condition(local.flatten(0, 1), torch.ones(5, dtype=DT), None).reshape(1, 5, -1)
+    stream = from_stream_model(model, frame, g.to_local(ee, frame), torch.ones(1, dtype=DT), cond=cond,
+                               particle_poses=local)
+    means = stream.prior.particle_means()  # (1, 5, T, 8)
+    T = model.cfg.horizon
+    assert means.shape == (1, 5, T, 8)
+    pos = model.norm.to_world("position", means[..., :3])
+    assert torch.allclose(pos, local[:, :, None, :3].expand(1, 5, T, 3), atol=1e-12)
+    assert torch.allclose(means[..., 3:7], local[:, :, None, 3:].expand(1, 5, T, 4), atol=1e-12)
+    # its world image is the virtual pose itself, whatever the frame
+    world, _ = stream.prior_world()
+    assert torch.allclose(world[0, :, 0, :3], virtual[0, :, :3], atol=1e-9)
+    # without per-particle poses every particle shares the true pose's prior, as before
+    shared = from_stream_model(model, frame, g.to_local(ee, frame), torch.ones(1, dtype=DT), cond=cond)
+    assert shared.prior.particle_means().shape == (1, 1, T, 8)
+    assert torch.allclose(shared.prior.particle_means()[:, 0], means[:, 0])
+
+
+def test_the_particle_policy_composes_streams_with_per_particle_priors():
+    """MSGPolicy's chunk is the composition of streams whose priors sit on the particles'
+    virtual poses (rebuilt here by hand from the same draws), not on the true EE pose."""
+    from msgbench.compose.composers import compose
+    from msgbench.compose.streams import from_stream_model
+
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
+    ee, frames = _frames()
+    grip = torch.ones(1, dtype=DT)
+    starts = g.make_pose(ee[:, :3] + torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0], [0.0, 0.0, 0.1]], dtype=DT),
+                         ee[:, 3:].expand(3, 4))
+    policy = MSGPolicy(skills, "ensemble", "particle_2d", particles=4, start_poses=starts, seed=0)
+    policy.reset()
+    chunk = policy.predict(ee, frames, grip, skill=torch.tensor([0]))
+    policy.reset()
+    virtual = policy._virtual_poses(ee, torch.tensor([0]))  # the same first draws as inside predict
+
+    def composed(centred: bool) -> torch.Tensor:
+        streams = []
+        for model in skills[0]:
+            frame = frames[model.frame]
+            local = g.to_local(virtual, frame[:, None])
+            cond = model.condition(local.flatten(0, 1), grip.expand(4), None).reshape(1, 4, -1)
+            streams.append(from_stream_model(model, frame, g.to_local(ee, frame), grip, cond=cond,
+                                             particle_poses=local if centred else None))
+        gen = torch.Generator()
+        gen.set_state(policy.generator.get_state())
+        return compose(streams, policy.weighting, policy.cfg, generator=gen).state[:, 0, :, :7]
+
+    assert torch.allclose(chunk.poses, composed(True), atol=1e-9)
+    assert not torch.allclose(chunk.poses, composed(False), atol=1e-4)

@@ -125,7 +125,7 @@ def _work_dtype(streams) -> torch.dtype:
 def _prior_sample(prior, K: int, generator) -> torch.Tensor:
     """``GaussianPrior.sample`` / ``MixturePrior.sample``: the same draws, rotations through
     ``kernels``. (B, K, T, 8) model units."""
-    m = prior.pick(K, generator) if isinstance(prior, MixturePrior) else prior.mean[:, None]
+    m = prior.pick(K, generator) if isinstance(prior, MixturePrior) else prior.particle_means()
     B, _, T, _ = m.shape
     eps = rng.randn(B, K, T, 7, generator=generator, dtype=prior.dtype)
     q = k.quat_mul(m[..., 3:7], k.quat_exp(prior.rot_std * eps[..., 3:6]))
@@ -221,9 +221,10 @@ def _ensemble(fields: _Fields, cfg, Z0: torch.Tensor, out: torch.dtype) -> Compo
 
 
 def _prior_world(fields: _Fields, dtype: torch.dtype):
-    """World prior means (B, 1, T, F, 8) and stds (F, 3), as ``reference._prior_stats``."""
+    """World prior means (B, K', T, F, 8) (K' = 1, or K per-particle means) and stds (F, 3),
+    as ``reference._prior_stats``."""
     streams = fields.streams
-    mean = torch.stack([s.prior.mean[:, None] for s in streams], dim=-2).to(torch.float64)
+    mean = torch.stack([s.prior.particle_means() for s in streams], dim=-2).to(torch.float64)
     mu = fields.maps.affine(mean, "to_world").to(dtype)
     std = torch.tensor([[s.prior.pos_std * s.norm.alpha, s.prior.rot_std, s.prior.grip_std] for s in streams],
                        dtype=torch.float64)

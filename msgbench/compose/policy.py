@@ -130,14 +130,15 @@ class MSGPolicy:
             streams = []
             for model in self.skills[k]:
                 frame, ee_local, context = _stream_inputs(model, ee_pose[rows], held)
-                cond = None
+                cond = local_v = None
                 if virtual is not None:  # per-particle conditions; the lead keeps the true pose
                     local_v = g.to_local(virtual, frame[:, None])
                     Kp = local_v.shape[1]
                     grip_k = gripper[rows][:, None].expand(-1, Kp).reshape(-1)
                     ctx_k = None if context is None else context[:, None].expand(-1, Kp, -1, -1).flatten(0, 1)
                     cond = model.condition(local_v.flatten(0, 1), grip_k, ctx_k).reshape(len(rows), Kp, -1)
-                streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond))
+                streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond,
+                                                 particle_poses=local_v))
             out = compose(streams, self.weighting, self.cfg, generator=rng.rows(self.generator, envs[rows]),
                           impl=self.impl)
             if virtual is not None:

@@ -56,7 +56,8 @@ class StreamEval:
 class GaussianPrior:
     """A stream's prior in its own local MODEL units, isotropic per group.
 
-    mean: (B, T, 8) local model-unit state (quaternion = rotation mean);
+    mean: (B, T, 8) local model-unit state (quaternion = rotation mean), or (B, K, T, 8)
+    one mean per particle (a ``pose`` prior centred on each particle's own pose);
     pos_std: model units; rot_std: radians (body frame); grip_std: gripper units.
     """
 
@@ -69,11 +70,15 @@ class GaussianPrior:
     def dtype(self) -> torch.dtype:
         return self.mean.dtype
 
+    def particle_means(self) -> torch.Tensor:
+        """(B, K', T, 8): K' = 1 (one mean for every particle) or K (one each)."""
+        return self.mean if self.mean.ndim == 4 else self.mean[:, None]
+
     def sample(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws."""
-        B, T, _ = self.mean.shape
-        eps = rng.randn(B, K, T, 7, generator=generator, dtype=self.mean.dtype)
-        return _draw(self.mean[:, None], eps, self)
+        m = self.particle_means()
+        eps = rng.randn(m.shape[0], K, m.shape[2], 7, generator=generator, dtype=self.mean.dtype)
+        return _draw(m, eps, self)
 
 
 @dataclasses.dataclass
@@ -188,10 +193,11 @@ class FrameStream:
         return self.to_world(self.prior.sample(K, generator))
 
     def prior_world(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """World image of a Gaussian prior: mean (B, 1, T, 8) and std (3,) [pos m, rot rad, gripper]."""
+        """World image of a Gaussian prior: mean (B, K', T, 8) (K' = 1, or K per-particle means)
+    and std (3,) [pos m, rot rad, gripper]."""
         if isinstance(self.prior, MixturePrior):
             raise TypeError(f"stream {self.name}: a mixture prior has no single mean; use prior_components_world")
-        return self.to_world(self.prior.mean[:, None]), self._prior_std()
+        return self.to_world(self.prior.particle_means()), self._prior_std()
 
     def prior_components_world(self) -> tuple[torch.Tensor, torch.Tensor]:
         """World images of the prior's components: means (B, 1, T, M, 8) (M = 1 for a
@@ -205,7 +211,8 @@ class FrameStream:
 
 
 def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_now: torch.Tensor, *,
-                      context: torch.Tensor | None = None, cond: torch.Tensor | None = None) -> FrameStream:
+                      context: torch.Tensor | None = None, cond: torch.Tensor | None = None,
+                      particle_poses: torch.Tensor | None = None) -> FrameStream:
     """A FrameStream from a trained ``policy.stream.StreamModel``.
 
     Args:
@@ -216,6 +223,10 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
         context: (B, C, 7) context frame poses in the frame, if the stream uses them.
         cond: optional (B, K, D) per-particle condition (virtual poses); default: the
             condition from ``ee_local`` shared by all K particles.
+        particle_poses: optional (B, K, 7) per-particle EE poses in the frame (the virtual
+            poses ``cond`` was made from): a ``pose`` prior is then centred on each
+            particle's own pose, as in training, where the prior is always centred on the
+            pose the stream is conditioned on.
 
     The ``pose`` and ``standard`` priors become a :class:`GaussianPrior`, ``mixture`` a
     :class:`MixturePrior` with one component per demo frame pose.
@@ -224,10 +235,13 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
     B, T = ee_local.shape[0], model.cfg.horizon
     dt = ee_local.dtype
     if pc.kind == "pose":
-        center = model.norm.to_model("position", ee_local[:, :3])
-        mean = join(center[:, None].expand(B, T, 3), ee_local[:, None, 3:].expand(B, T, 4),
-                    grip_now.to(dt)[:, None, None].expand(B, T, 1))
-        prior = GaussianPrior(mean, pc.pos_std / model.norm.alpha, pc.rot_std, pc.grip_std)
+        poses = ee_local[:, None] if particle_poses is None else particle_poses.to(dt)  # (B, K', 7)
+        K = poses.shape[1]
+        center = model.norm.to_model("position", poses[..., :3])
+        mean = join(center[:, :, None].expand(B, K, T, 3), poses[:, :, None, 3:].expand(B, K, T, 4),
+                    grip_now.to(dt)[:, None, None, None].expand(B, K, T, 1))
+        prior = GaussianPrior(mean[:, 0] if particle_poses is None else mean, pc.pos_std / model.norm.alpha,
+                              pc.rot_std, pc.grip_std)
     elif pc.kind == "standard":
         mean = torch.zeros(B, T, 8, dtype=dt)
         mean[..., 3] = 1.0
