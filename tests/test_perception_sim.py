@@ -113,6 +113,52 @@ def test_the_source_plugs_into_the_rollout(sources, pick_demos):
     assert all(k in first for k in ("render_ms", "describe_ms", "fit_ms"))
 
 
+def test_keypoint_frames_in_a_batch_are_those_of_lone_episodes(sources, pick_demos):
+    """Two demo replays in one batch read the same keypoint frames as each alone: every
+    episode is rendered in its own scene and keeps its own last good frame."""
+    from msgbench.policy.replay import DemoReplayPolicy
+    from msgbench.tasks.env import make_envs
+    from msgbench.tasks.rollout import RolloutConfig, run_episodes
+
+    spec, source = get_task("PickCube"), sources["PickCube"]
+    demo = pick_demos.demos[1]
+    seeds, kwargs = [demo.seed, 1005], dict(variation={"textured": True}, **CAMERA.env_kwargs())
+
+    class Recorded:  # the frames the rollout got, per episode, in order
+        def __init__(self):
+            self.got = {}
+
+        def reset(self, envs, spec):
+            source.reset(envs, spec)
+
+        def read(self, envs, names, rows):
+            out = source.read(envs, names, rows)
+            for j, row in enumerate(rows):
+                self.got.setdefault(row, []).append(out["cube"][j].clone())
+            return out
+
+    together, lone = Recorded(), []
+    envs = make_envs(spec, 2, **kwargs)
+    try:
+        run_episodes(spec, envs, DemoReplayPolicy(demo), seeds, RolloutConfig(), frame_source=together)
+        assert source.diagnostics[0]["rows"] == [0, 1]
+    finally:
+        envs.close()
+    for seed in seeds:
+        alone = Recorded()
+        env = make_envs(spec, 1, **kwargs)
+        try:
+            run_episodes(spec, env, DemoReplayPolicy(demo), [seed], RolloutConfig(), frame_source=alone)
+        finally:
+            env.close()
+        lone.append(alone.got[0])
+    for b in range(2):
+        assert len(together.got[b]) == len(lone[b]) >= 2  # the start and the skill switch
+        for a, c in zip(together.got[b], lone[b]):
+            assert torch.equal(a, c)
+    assert not torch.allclose(together.got[0][0], together.got[1][0])  # two scenes, two cube poses
+
+
 def _image(spec, variation, seed=3):
     env = make_env(spec, variation=variation, **CAMERA.env_kwargs())
     try:
