@@ -172,6 +172,7 @@ def test_provenance_in_suite_json_and_metrics(ci_run):
         p = json.loads((cell / "metrics.json").read_text())["provenance"]
         _check_provenance(p)
         assert p["worker"]["machine"]["cpu"] and p["worker"]["packages"]["torch"]  # where the episodes ran
+        assert len(p["worker"]["git"]["commit"]) == 40  # and on what code
         wall = p["wall"]
         assert wall["finished"] > wall["started"] and 0 < wall["eval_seconds"] <= wall["waited"] + 1
         assert wall["attempts"] == 1

@@ -136,7 +136,10 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
                 if verify:
                     verify_cell(suite_dir, d.name, plan.suite.name if plan else None)
                 rec = json.loads((d / name).read_text())
-                git = (rec.pop("provenance", None) or {}).get("git") or {}
+                prov = rec.pop("provenance", None) or {}
+                # the worker's checkout ran the episodes; the driver's stands in where it had none
+                worker = (prov.get("worker") or {}).get("git") or {}
+                git = worker if worker.get("commit") else prov.get("git") or {}
                 rec["commit"], rec["dirty"] = git.get("commit"), git.get("dirty")
                 if keys is None or rec["key"] in keys:
                     rows.append(rec)

@@ -194,7 +194,7 @@ class _Driver:
 
         kind, ident, t0, attempt, call = self.pending.pop(ref)
         try:
-            out, checksum_seconds = self.ray.get(ref)
+            out, checksum_seconds, worker_seconds = self.ray.get(ref)
             self.checksum_seconds += checksum_seconds
             if kind == "demos":  # what arrives is checked before it is written
                 verify_files(out, self.plan.demo_jobs[ident].path(self.cache), "the task is run again")
@@ -213,7 +213,7 @@ class _Driver:
             write_folder(out, job.path(self.cache))
             self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds,
                      checksum_seconds=checksum_seconds)
-            rates.record_demos(job, seconds, self.cache)
+            rates.record_demos(job, worker_seconds, self.cache)
             self.demos_ready(ident, out)
         elif kind == "streams":
             blob, info = out
@@ -236,28 +236,30 @@ class _Driver:
 
 
 def _measured(fn):
-    """``fn`` returning ``(its result, seconds it spent in msgbench.checksum)``."""
+    """``fn`` returning ``(its result, seconds it spent in msgbench.checksum, its own wall
+    seconds)``: the worker's time, without the time queued behind other tasks."""
 
     @functools.wraps(fn)
     def call(*args):
         from msgbench.checksum import spent
 
-        before = spent()
+        before, t0 = spent(), time.perf_counter()
         out = fn(*args)
-        return out, spent() - before
+        return out, spent() - before, time.perf_counter() - t0
 
     return call
 
 
 def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
     """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
-    from msgbench.provenance import machine, packages
+    from msgbench.provenance import git_state, machine, packages
     from msgbench.run.stages import evaluate_cell
 
     it = iter(stream_blobs)
     grouped = [[next(it) for _ in skill] for skill in cell.streams]
     out = evaluate_cell(cell, demo_files, grouped, threads)
-    out["worker"] = dict(machine=machine(), packages=packages(), threads=threads)  # where the episodes ran
+    # where the episodes ran, and on what code: a checkout can change during a long run
+    out["worker"] = dict(machine=machine(), packages=packages(), threads=threads, git=git_state())
     return out
 
 
