@@ -143,7 +143,9 @@ def test_each_stream_trained_once_and_shared(ci_run):
 def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp_path):
     rates = json.loads((ci_run["cache"] / "rates.json").read_text())
     assert rates["env_steps_per_s"]["PickCube"] > 0 and 0 < rates["steps_per_episode"]["PickCube"] <= 24
-    assert rates["demo_s"]["PickCube"] > 0 and rates["train_step_s"]["net32x64 h16 batch64"] > 0
+    assert rates["train_step_s"]["net32x64 h16 batch64"] > 0
+    if any(e["event"] == "demos_recorded" for e in ci_run["after"]):
+        assert rates["demo_s"]["PickCube"] > 0  # (the session's demo cache may hold them already)
     assert set(rates["policy"]) == {"single ode10 net32x64", "ensemble K1 ode10 net32x64", "flow K1 ode10 net32x64",
                                     "ensemble K4 ode10 net32x64"}
     assert all(set(t) == {"2"} for t in rates["policy"].values())  # a cell's 2 episodes ran as one batch
@@ -292,10 +294,11 @@ def test_ctrl_c_cancels_cleanly(ci_run, tmp_path):
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         deadline = time.time() + 120
-        while not any(e["event"] == "run_start" for e in read_events(tmp_path / "ci")):
+        # Ray is up once the driver finds the cached streams; the cells start right after
+        while not any(e["event"] == "stream_cached" for e in read_events(tmp_path / "ci")):
             assert time.time() < deadline and proc.poll() is None
-            time.sleep(0.2)
-        time.sleep(8)  # Ray is up and the first cells are running
+            time.sleep(0.1)
+        time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
