@@ -22,7 +22,7 @@ import numpy as np
 
 from msgbench import versions
 from msgbench.atomic import atomic_folder
-from msgbench.checksum import SUMS_NAME, ChecksumError, verify_folder
+from msgbench.checksum import SUMS_NAME, ChecksumError, sha256_file, verify_folder
 
 FORMAT_VERSION = 2  # 2: SHA256SUMS beside the manifest
 H5_NAME = "trajectories.h5"
@@ -91,14 +91,6 @@ def demo_key(task: str, env_id: str, expert_version: int, seed: int, n: int,
                    expert_version=expert_version, seed=seed, n=n, env_kwargs=env_kwargs, variation=variation)
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------- recording
@@ -204,7 +196,7 @@ def write_demo_set(spec, n: int, seed: int, dest: Path, **kwargs) -> dict[str, A
     """Record into a temporary folder beside ``dest``, add the manifest, then rename."""
     with atomic_folder(dest) as tmp:
         meta = record_demos(spec, n, seed, tmp, **kwargs)
-        meta["files"] = {name: _sha256(tmp / name) for name in (H5_NAME, JSON_NAME)}
+        meta["files"] = {name: sha256_file(tmp / name) for name in (H5_NAME, JSON_NAME)}
         meta["format"] = FORMAT_VERSION
         meta["code_version"] = versions.DEMO_VERSION
         (tmp / MANIFEST_NAME).write_text(json.dumps(meta, indent=2))
@@ -275,7 +267,7 @@ def load_demo_set(path: Path) -> DemoSet:
         f = path / name
         if not f.is_file():
             raise DemoFileError(f"{f}: missing; delete {path} and rerun")
-        if _sha256(f) != digest:
+        if sha256_file(f) != digest:
             raise DemoFileError(f"{f}: truncated or corrupt (hash differs from {manifest}); "
                                 f"delete {path} and rerun")
     demos = []
