@@ -37,7 +37,7 @@ from msgbench.policy.train import TrainConfig
 from msgbench.run import rates
 from msgbench.run.stages import EVAL_DTYPE, build_policy
 from msgbench.suite.schema import Method, ModelOptions
-from msgbench.tasks.env import make_env, make_envs
+from msgbench.tasks.env import make_envs
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, LoopTiming, RolloutConfig, run_episodes
 
@@ -95,9 +95,9 @@ def main() -> None:
         spec = get_task(task)
         demos = get_demos(spec, args.demos, 0)
         cfg = RolloutConfig(skill_timeouts=skill_timeouts([d.skill for d in demos.demos], spec.n_skills))
-        env = make_env(spec)
-        raw = raw_steps(env, 300, seeds[0])
-        env.close()
+        envs = make_envs(spec, 1)  # the env the loop drives (made as evaluation makes it)
+        raw = raw_steps(envs.envs[0], 300, seeds[0])
+        envs.close()
         rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
         print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
         print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'success':>7} {'peak MB':>7}")

@@ -74,6 +74,8 @@ def make_envs(spec: TaskSpec, n: int, *, render: bool = False, variation: dict |
 
     if n < 1:
         raise ValueError(f"make_envs needs n >= 1 envs, got {n}")
+    if "reward_mode" not in spec.env_kwargs:  # evaluation reads info["success"], never a reward (5 % of a step)
+        overrides = {"reward_mode": "none", **overrides}
     backend = overrides.get("sim_backend", spec.env_kwargs.get("sim_backend", CPU_DEFAULTS["sim_backend"]))
     if backend == "physx_cuda":
         if not torch.cuda.is_available():
