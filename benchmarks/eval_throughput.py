@@ -12,8 +12,9 @@ production loop (``tasks.rollout.run_episodes``). Timings include making and res
 the envs, as a cell pays them. In the same run the raw env is stepped with a fixed action
 (no policy), for the loop / raw env steps/s ratio. What it measures also refreshes the
 rates that ``msgbench validate`` estimates from (``run.rates``), at each batch size. With ``--json`` the last line holds
-every figure, and the ratios ``speedup_<method>_b<B>`` (batched over serial episodes/s)
-and ``loop_over_raw_<method>_b<B>``.
+every figure, and the ratios ``speedup_<method>_b<B>`` (batched over serial episodes/s),
+``loop_over_raw_<method>_b<B>`` (env steps/s through the loop, making the envs left out,
+over the raw env's) and ``cell_over_raw_<method>_b<B>`` (the same with making the envs in).
 """
 
 from __future__ import annotations
@@ -58,21 +59,24 @@ def streams_for(spec, demos, method: Method, train: TrainConfig):
 def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
     """The cell's episodes in batches of ``batch`` (envs made once, reused by later batches)."""
     t0 = time.perf_counter()
-    envs, episodes, timing = None, [], LoopTiming()
+    envs, episodes, timing, setup = None, [], LoopTiming(), 0.0
     try:
         for start in range(0, len(seeds), batch):
             part = seeds[start:start + batch]
             if envs is None or envs.num_envs != len(part):
                 if envs is not None:
                     envs.close()
+                ts = time.perf_counter()
                 envs = make_envs(spec, len(part))
+                setup += time.perf_counter() - ts
             episodes += run_episodes(spec, envs, policy, part, cfg, timing=timing)
     finally:
         if envs is not None:
             envs.close()
     wall = time.perf_counter() - t0
     steps = sum(ep.steps for ep in episodes)
-    return dict(seconds=wall, episodes_per_s=len(episodes) / wall, steps=steps, steps_per_s=steps / wall,
+    return dict(seconds=wall, setup_seconds=setup, loop_steps_per_s=steps / (wall - setup),
+                episodes_per_s=len(episodes) / wall, steps=steps, steps_per_s=steps / wall,
                 success=sum(ep.success for ep in episodes) / len(episodes), episodes=episodes,
                 timing=dataclasses.asdict(timing))
 
@@ -100,7 +104,7 @@ def main() -> None:
         envs.close()
         rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
         print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
-        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'success':>7} {'peak MB':>7}")
+        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'cell/raw':>8} {'success':>7} {'peak MB':>7}")
         for name in args.methods:
             method = Method(**METHODS[name])
             skills = streams_for(spec, demos, method, train)
@@ -112,16 +116,18 @@ def main() -> None:
                 rates.record_cell(SimpleNamespace(task=SimpleNamespace(name=task), method=method), r, MODEL)
                 del r["episodes"]
                 serial = serial or r
-                r["loop_over_raw"] = r["steps_per_s"] / raw
+                r["loop_over_raw"] = r["loop_steps_per_s"] / raw  # through the loop: without making the envs
+                r["cell_over_raw"] = r["steps_per_s"] / raw  # what a cell gets: making the envs included
                 r["speedup"] = r["episodes_per_s"] / serial["episodes_per_s"]
                 r["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 rows[f"{name}_b{batch}"] = r
                 print(f"  {name:<13} {batch:>3} {r['episodes_per_s']:>10.2f} {r['steps_per_s']:>8.0f} "
-                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['success']:>7.2f} "
+                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['cell_over_raw']:>8.2f} {r['success']:>7.2f} "
                       f"{r['peak_rss_mb']:>7.0f}", flush=True)
                 if batch > 1:
                     figures.setdefault(f"speedup_{name}_b{batch}", []).append(r["speedup"])
                     figures.setdefault(f"loop_over_raw_{name}_b{batch}", []).append(r["loop_over_raw"])
+                    figures.setdefault(f"cell_over_raw_{name}_b{batch}", []).append(r["cell_over_raw"])
     for key, value in list(figures.items()):  # ratios: the mean over tasks
         if isinstance(value, list):
             figures[key] = sum(value) / len(value)
