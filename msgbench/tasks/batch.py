@@ -106,6 +106,7 @@ class GpuEnvs:
 
     def __init__(self, env):
         self.env = env
+        self._last: torch.Tensor | None = None  # the last actions, held by ended rows
         self.device = torch.device(str(getattr(env.unwrapped, "device", "cuda")))
 
     @property
