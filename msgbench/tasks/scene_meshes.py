@@ -216,7 +216,7 @@ def _merge(meshes: list) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(vs), np.concatenate(fs)
 
 
-# ------------------------------------------------------------------ the contract
+# ------------------------------------------------------------------ what the rollout and the traces read
 def scene_meshes(env) -> dict[str, dict[str, np.ndarray]]:
     """Every body's mesh in its own frame, with its colour (see the module docstring).
 
