@@ -287,9 +287,14 @@ def run(
     from msgbench.suite.plan import make_plan
     from msgbench.term import make_console
 
+    import signal
+
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
     console = make_console()
     plan = make_plan(s)
+    # a shell starts background jobs (`nohup msgbench run ... &`) with SIGINT ignored, and
+    # Python keeps it so: honour it anyway, so `kill -INT <pid>` stops a run as Ctrl-C does
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
                            console=console, progress=progress)
