@@ -226,6 +226,9 @@ class MeasuredSource:
     def read(self, env, names, rows=None):
         from msgbench.perception.metrics import frame_error
 
+        from msgbench.tasks.batch import as_batch
+
+        env = as_batch(env)
         out = self.inner.read(env, names, rows)
         record = self.inner.diagnostics[-1] if self.inner.diagnostics else {"frames": {}}
         rows = record.get("rows", [0])
@@ -234,7 +237,7 @@ class MeasuredSource:
             for j, row in enumerate(rows):
                 if j < len(kinds) and kinds[j] == "ground_truth":
                     continue
-                scene, index = env.locate(row) if hasattr(env, "locate") else (env, row)
+                scene, index = env.locate(row)
                 gt = self.spec.frames[name](scene).to(torch.float64)[index]
                 pos, rot = frame_error(poses[j:j + 1].numpy(), gt[None].numpy(), self.symmetry)
                 ok = j < len(kinds) and kinds[j] == "estimate"

@@ -137,10 +137,6 @@ class LoopTiming:
     calls: int = 0
     rows: int = 0
 
-    def add(self, other: LoopTiming) -> None:
-        for f in dataclasses.fields(self):
-            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
-
 
 def _frame_names(spec: TaskSpec) -> list[str]:
     return [f for f in spec.frames if any(f in s.frames for s in spec.skills)]
@@ -155,8 +151,8 @@ def _row(diagnostics: dict[str, Any], j: int, b: int) -> dict[str, Any]:
 class _Record:
     """One episode's record as it grows; frozen once the episode ends."""
 
-    def __init__(self, spec: TaskSpec, config: RolloutConfig, names: list[str], recorded: bool, env):
-        self.spec, self.names = spec, names
+    def __init__(self, config: RolloutConfig, names: list[str], recorded: bool, env):
+        self.names = names
         self.traj, self.grips, self.skills, self.calls, self.diags, self.timeouts = [], [], [], [], [], []
         self.objects = {n: [] for n in names} if recorded and config.record_objects else None
         self.chunks = [] if recorded and config.record_chunks else None
@@ -164,10 +160,13 @@ class _Record:
         self.scene = recorded and config.record_scene and env is not None
         self.cam = recorded and config.record_camera and env is not None
         self.meshes = self.poses = self.images = None
-        if self.scene:
-            from msgbench.tasks.scene_meshes import scene_meshes
+        if self.scene or self.cam:
+            from msgbench.tasks import scene_meshes as sm
 
-            self.meshes, self.poses = scene_meshes(env), {}
+            self.sm = sm
+        if self.scene:
+            self.meshes = self.sm.scene_meshes(env)
+            self.poses = {name: [] for name in self.meshes}
         if self.cam:
             self.images = []
 
@@ -178,14 +177,10 @@ class _Record:
             for n in self.names:
                 self.objects[n].append(objects[n])
         if self.scene:
-            from msgbench.tasks.scene_meshes import scene_poses
-
-            for name, pose in scene_poses(self.env, list(self.meshes)).items():
-                self.poses.setdefault(name, []).append(torch.as_tensor(pose, dtype=DTYPE))
+            for name, pose in self.sm.scene_poses(self.env, list(self.poses)).items():
+                self.poses[name].append(torch.as_tensor(pose, dtype=DTYPE))
         if self.cam:
-            from msgbench.tasks.scene_meshes import camera_image
-
-            self.images.append(camera_image(self.env))
+            self.images.append(self.sm.camera_image(self.env))
 
     def episode(self, seed: int, success: bool, wall: float) -> Episode:
         return Episode(
@@ -219,7 +214,8 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
             episode draws its own random numbers and its result does not depend on the batch.
         record: which episodes (indices into ``seeds``) the ``record_*`` flags apply to;
             default all.
-        timing: if given, the env and policy seconds of this batch are added to it.
+        timing: if given, the env and policy seconds of this batch are added to it (one
+            LoopTiming can gather several batches).
 
     Returns:
         One Episode per seed, in order.
@@ -243,7 +239,7 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     held = {EE_FRAME: ee.clone(), **{n: p.clone() for n, p in source.read(envs, names, everyone).items()}}
     recorded = set(everyone if record is None else record)
     single = isinstance(envs, CpuEnvs)
-    recs = [_Record(spec, config, names, b in recorded, envs.locate(b)[0] if single else None) for b in everyone]
+    recs = [_Record(config, names, b in recorded, envs.locate(b)[0] if single else None) for b in everyone]
     for b, objects in _objects(spec, envs, names, recs, everyone).items():
         recs[b].pose(ee[b].clone(), objects)
     skill = torch.zeros(B, dtype=torch.long)
@@ -253,7 +249,7 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     active = torch.ones(B, dtype=torch.bool)
     wall = torch.zeros(B, dtype=torch.float64)
     last = spec.n_skills - 1
-    clocks = LoopTiming()
+    clocks = timing if timing is not None else LoopTiming()
     t = 0  # envs run in lockstep: every running env has taken t steps
     while t < max_steps and bool(active.any()):
         rows = torch.nonzero(active).flatten()
@@ -321,8 +317,6 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
             for name, pose in source.read(envs, names, advance.tolist()).items():
                 held[name][advance] = pose
     wall[active] = time.perf_counter() - t0
-    if timing is not None:
-        timing.add(clocks)
     return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b])) for b in everyone]
 
 
