@@ -1,58 +1,162 @@
-"""Success against training steps on a task, to choose the default training budget (not a test).
+"""Validation success and chunk error against the training budget, to choose the default (not a test).
 
-    python benchmarks/learning_curve.py [--task PickCube] [--baseline start_frame] \
-        [--steps 250 500 1000 1500] [--episodes 20]
+    python benchmarks/learning_curve.py --tasks PickCube StackCube PegInsertionSide OpenDrawer \\
+        [--budgets 32x64:cosine:500 ...] [--episodes 20] [--out docs/tuning/learning_curve.jsonl]
 
-Uses validation seeds (from 5_000), never the evaluation seeds. Prints one row per budget
-with a 95% Wilson interval and the training seconds it cost.
+For every (task, width, schedule, steps) it trains the object-frame streams of the task
+(one per skill) on 10 demos (seeds from 0) and measures:
+
+- validation success of the object-frame policy on ``--episodes`` validation seeds (from
+  5_000, never the evaluation seeds), with a 95% Wilson interval;
+- chunk error of each stream on held-out demos (recorded from seed 7_000, inside the
+  validation range and past the validation episodes): one sampled chunk per held-out
+  step against the demo's commanded chunk, mean position error (mm) and rotation error
+  (deg) over the chunk; the same on the training demos shows over-fitting;
+- the training seconds of each stream (one thread).
+
+Rows are appended to ``--out`` as JSON lines, one per budget, so an interrupted run
+resumes where it stopped. ``--summary`` prints the table of a finished file.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import subprocess
 import time
+from pathlib import Path
 
 import torch
 
+import msgbench.geometry as g
+from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import get_demos
 from msgbench.data.skills import skill_timeouts
-from msgbench.policy.baselines import BASELINES, baseline_streams
+from msgbench.policy.baselines import baseline_streams
+from msgbench.policy.network import NetConfig
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.report.stats import wilson_interval
-from msgbench.tasks.env import make_env
+from msgbench.run.stages import EVAL_DTYPE
+from msgbench.tasks.env import make_envs
 from msgbench.tasks.registry import get_task
-from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episode
+from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
+
+HELD_OUT_SEED = 7_000
+DEFAULT_BUDGETS = ["32x64:cosine:500", "32x64:cosine:1000", "32x64:cosine:2000", "32x64:cosine:4000",
+                   "64x128:cosine:1000", "64x128:cosine:2000", "32x64:constant:2000"]
+
+
+def parse_budget(text: str) -> tuple[tuple[int, ...], str, int]:
+    """"32x64:cosine:2000" -> ((32, 64), "cosine", 2000)."""
+    try:
+        width, schedule, steps = text.split(":")
+        return tuple(int(w) for w in width.split("x")), schedule, int(steps)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budget {text!r} is not WIDTHxWIDTH:SCHEDULE:STEPS, "
+                                         "for example 32x64:cosine:2000") from None
+
+
+@torch.no_grad()
+def chunk_error(model, demos, skill: int, seed: int = 0) -> dict[str, float]:
+    """Mean position (mm) and rotation (deg) error of one sampled chunk per demo step."""
+    s = stream_samples(demos, skill, model.frame, model.cfg.horizon, model.cfg.frame_rule, model.cfg.context)
+    z1, _ = model.sample(s.obs.to(EVAL_DTYPE), s.gripper_now.to(EVAL_DTYPE), steps=10,
+                         context=s.context.to(EVAL_DTYPE) if model.cfg.context else None,
+                         generator=torch.Generator().manual_seed(seed))
+    local, _ = model.to_local_poses(z1)
+    pos = (local[..., :3] - s.chunk[..., :3]).norm(dim=-1).mean()
+    rot = g.quat_angle(s.chunk[..., 3:], local[..., 3:]).mean()
+    return dict(pos_mm=1000 * float(pos), rot_deg=math.degrees(float(rot)), samples=len(s))
+
+
+def measure(spec, demos, held_out, width, schedule, steps, episodes: int) -> dict:
+    cfg = StreamConfig(net=NetConfig(down_dims=width))
+    train = TrainConfig(steps=steps, schedule=schedule)
+    streams, per_stream = [], []
+    for choice in baseline_streams(spec, "object_frame"):
+        t0 = time.perf_counter()
+        model, cached = get_stream(demos, choice, cfg, train)
+        seconds = None if cached else time.perf_counter() - t0
+        model = model.to(EVAL_DTYPE)
+        streams.append(model)
+        per_stream.append(dict(skill=choice.skill, frame=choice.frame, train_s=seconds,
+                               held_out=chunk_error(model, held_out.demos, choice.skill),
+                               train_demos=chunk_error(model, demos.demos, choice.skill)))
+    timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills)
+    seeds = list(range(VAL_SEED_START, VAL_SEED_START + episodes))
+    envs = make_envs(spec, len(seeds))
+    try:
+        eps = run_episodes(spec, envs, SingleStreamPolicy(streams), seeds, RolloutConfig(skill_timeouts=timeouts))
+    finally:
+        envs.close()
+    wins = sum(e.success for e in eps)
+    lo, hi = wilson_interval(wins, len(eps))
+    return dict(task=spec.name, width=list(width), schedule=schedule, steps=steps, episodes=len(eps),
+                successes=wins, success=wins / len(eps), ci=[lo, hi], seeds=[seeds[0], seeds[-1]],
+                streams=per_stream)
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def summary(path: Path) -> None:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    print(f"{'task':<18} {'width':>7} {'schedule':>8} {'steps':>6} {'success':>7} {'95% CI':>13} "
+          f"{'held-out mm':>11} {'deg':>5} {'train mm':>8} {'train s':>7}")
+    for r in sorted(rows, key=lambda r: (r["task"], r["width"], r["schedule"], r["steps"])):
+        held = [s["held_out"] for s in r["streams"]]
+        trn = [s["train_demos"] for s in r["streams"]]
+        secs = [s["train_s"] for s in r["streams"] if s["train_s"] is not None]
+        mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+        print(f"{r['task']:<18} {'x'.join(map(str, r['width'])):>7} {r['schedule']:>8} {r['steps']:>6} "
+              f"{r['success']:>7.2f} [{r['ci'][0]:.2f}, {r['ci'][1]:.2f}] "
+              f"{mean([h['pos_mm'] for h in held]):>11.1f} {mean([h['rot_deg'] for h in held]):>5.1f} "
+              f"{mean([t['pos_mm'] for t in trn]):>8.1f} {(max(secs) if secs else float('nan')):>7.0f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="PickCube")
-    parser.add_argument("--baseline", default="start_frame", choices=BASELINES)
+    parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube", "PegInsertionSide", "OpenDrawer"])
+    parser.add_argument("--budgets", nargs="+", type=parse_budget, default=[parse_budget(b) for b in DEFAULT_BUDGETS])
     parser.add_argument("--demos", type=int, default=10)
-    parser.add_argument("--steps", type=int, nargs="+", default=[250, 500, 1000, 1500])
+    parser.add_argument("--held-out", type=int, default=5, help="held-out demos for the chunk error")
     parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=Path("docs/tuning/learning_curve.jsonl"))
+    parser.add_argument("--summary", action="store_true", help="print the table of --out and stop")
     args = parser.parse_args()
+    if args.summary:
+        summary(args.out)
+        return
     torch.set_num_threads(1)
-    spec = get_task(args.task)
-    demos = get_demos(spec, args.demos, 0)
-    timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills)
-    env = make_env(spec)
-    print(f"{spec.name} {args.baseline}, {args.demos} demos, {args.episodes} validation episodes")
-    print(f"{'steps':>6} {'success':>8} {'95% CI':>14} {'train s':>8}")
-    for steps in args.steps:
-        t0 = time.perf_counter()
-        streams = [get_stream(demos, c, StreamConfig(), TrainConfig(steps=steps))[0]
-                   for c in baseline_streams(spec, args.baseline)]
-        train_s = time.perf_counter() - t0
-        policy = SingleStreamPolicy(streams)
-        wins = sum(run_episode(spec, env, policy, VAL_SEED_START + i, RolloutConfig(skill_timeouts=timeouts)).success
-                   for i in range(args.episodes))
-        lo, hi = wilson_interval(wins, args.episodes)
-        print(f"{steps:>6} {wins / args.episodes:>8.2f} [{lo:.2f}, {hi:.2f}] {train_s:>8.1f}", flush=True)
-    env.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = set()
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                done.add((r["task"], tuple(r["width"]), r["schedule"], r["steps"]))
+    commit = _commit()
+    for task in args.tasks:
+        spec = get_task(task)
+        demos = get_demos(spec, args.demos, 0)
+        held_out = get_demos(spec, args.held_out, HELD_OUT_SEED)
+        for width, schedule, steps in args.budgets:
+            if (task, width, schedule, steps) in done:
+                continue
+            row = measure(spec, demos, held_out, width, schedule, steps, args.episodes)
+            row.update(commit=commit, demos=args.demos, held_out_seed=HELD_OUT_SEED)
+            with args.out.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(json.dumps({k: row[k] for k in ("task", "width", "schedule", "steps", "success")}), flush=True)
 
 
 if __name__ == "__main__":

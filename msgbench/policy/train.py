@@ -24,13 +24,17 @@ from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
 
+SCHEDULES = ("cosine", "constant")
+
+
 class TrainingError(RuntimeError):
     """Training cannot go on (a NaN or inf loss, bad data)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """steps: optimiser steps; batch: samples per step; ema: EMA decay of the weights."""
+    """steps: optimiser steps; batch: samples per step; ema: EMA decay of the weights;
+    schedule: the learning rate after warm-up, "cosine" (to 0 at ``steps``) or "constant"."""
 
     steps: int = 1500
     batch: int = 128
@@ -42,12 +46,15 @@ class TrainConfig:
     progress_weight: float = 1.0
     logvar_weight: float = 0.1
     rotation_weight: float = 10.0
+    schedule: str = "cosine"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1:
             raise ValueError(f"steps and batch must be >= 1, got {self.steps}, {self.batch}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -56,6 +63,8 @@ class TrainConfig:
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
     if step < cfg.warmup:
         return (step + 1) / cfg.warmup
+    if cfg.schedule == "constant":
+        return 1.0
     frac = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
     return 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
 
