@@ -18,7 +18,7 @@ DEMO_VERSION = 1
 
 # Training a stream: data/dataset.py and skills.py, policy/ (stream, network, flow, priors,
 # units, variance, train, checkpoint contents).
-TRAIN_VERSION = 1
+TRAIN_VERSION = 2  # 2: logvar targets per aligned time step across demos (was: pooled in progress bins)
 
 # Evaluating a cell: compose/ (composers, weightings, the fused and batched paths),
 # policy/single.py and api.py, tasks/rollout.py and env.py, perception/, run/stages.py's

@@ -267,7 +267,7 @@ def _mixture_stream(frame, skill, seed, prior=None):
     torch.manual_seed(seed)
     samples, *_ = synthetic_samples(n=32, T=16)
     samples.frame = random_pose(gen(seed), 4).repeat(8, 1)
-    cfg = StreamConfig(net=NetConfig(kind="mlp", hidden=32, layers=2), var_bins=4,
+    cfg = StreamConfig(net=NetConfig(kind="mlp", hidden=32, layers=2),
                        prior=prior or PriorConfig("mixture"))
     return build_stream(samples, cfg, frame=frame, skill=skill, task="toy")
 

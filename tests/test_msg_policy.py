@@ -12,7 +12,7 @@ from msgbench.policy.train import build_stream
 from tests.test_policy_parts import synthetic_samples
 
 DT = torch.float64
-CFG = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), var_bins=4)
+CFG = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2))
 
 
 def _stream(frame, skill, cfg=CFG, seed=0):
@@ -64,7 +64,7 @@ def test_reset_makes_predictions_reproducible_and_composer_changes_the_output():
 def test_streams_from_other_skills_or_priors_are_rejected():
     with pytest.raises(ValueError, match="belongs to skill 1, not to skill 0"):
         MSGPolicy([[_stream("EE", 0), _stream("cube", 1)]])
-    other = StreamConfig(net=CFG.net, var_bins=4, prior=PriorConfig("pose", pos_std=0.1))
+    other = StreamConfig(net=CFG.net, prior=PriorConfig("pose", pos_std=0.1))
     with pytest.raises(ValueError, match="different priors or prior scales"):
         MSGPolicy([[_stream("EE", 0), _stream("cube", 0, cfg=other)]])
     with pytest.raises(ValueError, match="unknown composer"):
@@ -123,7 +123,7 @@ def test_batched_particle_evaluation_matches_a_loop(kind):
     from msgbench.compose.streams import from_stream_model
     from msgbench.policy.single import stream_inputs
 
-    cfg = StreamConfig(net=NetConfig(kind=kind, down_dims=(16, 32), hidden=64, layers=2), var_bins=4)
+    cfg = StreamConfig(net=NetConfig(kind=kind, down_dims=(16, 32), hidden=64, layers=2))
     model = _stream("cube", 0, cfg=cfg).eval()
     ee, frames = _frames()
     frame, ee_local, _ = stream_inputs(model, ee, frames)

@@ -136,15 +136,59 @@ def test_logvar_targets_recover_known_per_time_variance():
     pos = torch.randn(n_demo, S, 3, dtype=DT, generator=gen) * pos_std[None, :, None]
     rot = g.quat_exp(torch.randn(n_demo, S, 3, dtype=DT, generator=gen) * rot_std[None, :, None])
     poses = torch.cat([pos, rot], -1).reshape(-1, 7)
-    table = variance_table(poses, prog.repeat(n_demo), n_bins=S, smooth=0)
+    demo = torch.arange(n_demo).repeat_interleave(S)
+    table = variance_table(poses, prog.repeat(n_demo), demo)
+    assert table.n_steps == S  # demos of one length are aligned as they are: one row per action
     var = table.logvar.exp()
     assert torch.allclose(var[:, :3].sqrt(), pos_std[:, None].expand(S, 3), rtol=0.12)
     assert torch.allclose(var[:, 3:].sqrt(), rot_std[:, None].expand(S, 3), rtol=0.12)
-    centres = (torch.arange(S, dtype=DT) + 0.5) / S
-    assert torch.allclose(table.lookup(centres), table.logvar, atol=1e-9)
+    assert torch.allclose(table.lookup(prog), table.logvar, atol=1e-9)
     two = grouped(table.logvar)
     assert two.shape == (S, 2)
     assert torch.allclose(two[:, 0].exp(), var[:, :3].mean(-1))
+
+
+def _smooth_demos(n_demo: int, lengths: list[int], std_of, seed: int = 0):
+    """Demos whose local position is a fixed path plus std_of(progress) * eps_d, eps_d one
+    standard normal 3-vector per demo: the variance across demos at progress p is std_of(p)^2
+    whatever each demo's length."""
+    gen = torch.Generator().manual_seed(seed)
+    poses, prog, demo = [], [], []
+    for d in range(n_demo):
+        S = lengths[d % len(lengths)]
+        p = (torch.arange(S, dtype=DT) + 1) / S
+        eps = torch.randn(3, dtype=DT, generator=gen)
+        path = torch.stack([0.3 * p, 0.1 * torch.sin(3 * p), 0.2 - 0.1 * p], -1)
+        pos = path + std_of(p)[:, None] * eps
+        poses.append(torch.cat([pos, g.quat_exp(torch.zeros(S, 3, dtype=DT))], -1))
+        prog.append(p)
+        demo.append(torch.full((S,), d))
+    return torch.cat(poses), torch.cat(prog), torch.cat(demo)
+
+
+def test_logvar_targets_align_demos_of_different_lengths():
+    std_of = lambda p: 0.01 + 0.03 * p  # noqa: E731
+    poses, prog, demo = _smooth_demos(300, [16, 20, 25], std_of)
+    table = variance_table(poses, prog, demo)
+    assert table.n_steps == 20  # the median length
+    grid = (torch.arange(20, dtype=DT) + 1) / 20
+    assert torch.allclose(table.logvar.exp()[:, :3].sqrt(), std_of(grid)[:, None].expand(20, 3), rtol=0.1)
+
+
+def test_logvar_targets_keep_a_sharp_drop():
+    # demos spread 5 cm apart until halfway, then converge to within 2 mm (a grasp): the
+    # per-step targets drop within one aligned step, as a Gaussian per time step does
+    std_of = lambda p: torch.where(p <= 0.5, 0.05, 0.002)  # noqa: E731
+    poses, prog, demo = _smooth_demos(200, [30], std_of)
+    std = variance_table(poses, prog, demo).logvar.exp()[:, 0].sqrt()
+    assert std.shape == (30,)
+    assert (std[:15] > 0.04).all() and (std[15:] < 0.003).all()
+
+
+def test_logvar_targets_need_two_demos():
+    poses, prog, demo = _smooth_demos(1, [10], lambda p: 0.01 + 0 * p)
+    with pytest.raises(ValueError, match="at least 2 demos"):
+        variance_table(poses, prog, demo)
 
 
 # ------------------------------------------------------------------ ACPL
@@ -178,7 +222,7 @@ def synthetic_samples(n=256, T=4, seed=0, mean=(0.3, -0.2, 0.1), std=(0.02, 0.01
     ), m, s, q_mean
 
 
-TINY = StreamConfig(horizon=4, net=NetConfig(kind="mlp", hidden=128, layers=3), var_bins=4,
+TINY = StreamConfig(horizon=4, net=NetConfig(kind="mlp", hidden=128, layers=3),
                     prior=PriorConfig("pose", pos_std=0.05, rot_std=0.3))
 
 
@@ -208,7 +252,7 @@ def test_nan_in_data_raises_a_clear_error():
 
 def test_save_load_round_trip_is_bit_identical(tmp_path):
     samples, *_ = synthetic_samples(n=32)
-    for cfg in (TINY, StreamConfig(horizon=4, net=NetConfig(down_dims=(8, 16), groups=4), var_bins=4,
+    for cfg in (TINY, StreamConfig(horizon=4, net=NetConfig(down_dims=(8, 16), groups=4),
                                    logvar_dims=2, prior=PriorConfig("mixture"))):
         model = train_stream(samples, cfg, TrainConfig(steps=3, batch=8), frame="f", skill=1, task="toy")
         path = save_stream(model, tmp_path / f"{cfg.net.kind}.safetensors")

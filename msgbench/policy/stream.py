@@ -37,7 +37,6 @@ class StreamConfig:
         condition: condition on the current EE pose in the frame (off: the paper's
             "w/o conditioning" ablation).
         context: frames whose poses join the condition (the global-frame baseline).
-        var_bins, var_smooth: the logvar supervision's progress bins and smoothing width.
         frame_rule: how frame poses are read (skill_start | every_chunk).
     """
 
@@ -47,8 +46,6 @@ class StreamConfig:
     logvar_dims: int = 6
     condition: bool = True
     context: tuple[str, ...] = ()
-    var_bins: int = 10
-    var_smooth: float = 1.0
     frame_rule: str = "skill_start"
 
     def __post_init__(self) -> None:

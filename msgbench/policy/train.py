@@ -82,7 +82,7 @@ def build_stream(samples: StreamSamples, cfg: StreamConfig, *, frame: str, skill
     name = f"{task}/skill{skill}/{frame}"
     _check_finite(samples, name)
     norm = Normalizer.fit(torch.cat([samples.chunk[..., :3].reshape(-1, 3), samples.obs[:, :3]]))
-    table = variance_table(samples.chunk[:, 0], samples.progress[:, 0], cfg.var_bins, cfg.var_smooth)
+    table = variance_table(samples.chunk[:, 0], samples.progress[:, 0], samples.demo)
     mixture = None
     if cfg.prior.kind == "mixture":
         # a world Gaussian where the demos' EE was, mapped through the demos' frame poses

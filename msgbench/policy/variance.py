@@ -1,9 +1,16 @@
-"""Log-variance supervision: a discrete-time Gaussian process over skill progress (MiDiGaP-style).
+"""Log-variance supervision: a discrete-time Gaussian process over the demos (MiDiGaP-style).
 
-For one stream, the local poses of all demos of a skill are binned by progress. In
-each bin the mean pose is the tangent (Karcher) mean, and the variance is the
-per-dimension variance of the tangent vectors at that mean. The per-bin log variances
-are smoothed across bins and looked up by progress to supervise the logvar head.
+For one stream, every demo's skill is time-aligned to the same N steps (N: the demos'
+median skill length): each demo is resampled at progress (n + 1) / N, n = 0..N-1 (the progress labels'
+convention: a skill of N actions is aligned as it is), by geodesic
+interpolation between its two nearest actions. At each aligned step the mean pose is
+the tangent (Karcher) mean across demos, and the variance the per-dimension variance
+of the demos' tangent vectors at that mean. The per-step log variances are looked up by
+progress to supervise the logvar head.
+
+Pooling all the actions inside a coarse progress bin (the earlier targets) would count
+the motion within the bin as variance and blur the sharp drops where demos converge
+(the paper's Fig. 6b); one Gaussian per aligned step keeps them.
 """
 
 from __future__ import annotations
@@ -14,25 +21,25 @@ import torch
 
 import msgbench.geometry as g
 
-MIN_VAR = 1e-6  # floor (world units^2): a bin where every demo agrees is not infinitely certain
+MIN_VAR = 1e-6  # floor (world units^2): a step where every demo agrees is not infinitely certain
 
 
 @dataclasses.dataclass
 class VarianceTable:
-    """logvar: (n_bins, 6) world-unit log variances of [x, y, z, rx, ry, rz] in the stream's frame,
-    at bin centres (k + 0.5) / n_bins of progress."""
+    """logvar: (N, 6) world-unit log variances of [x, y, z, rx, ry, rz] in the stream's frame,
+    row n at progress (n + 1) / N (the aligned time steps)."""
 
     logvar: torch.Tensor
 
     @property
-    def n_bins(self) -> int:
+    def n_steps(self) -> int:
         return self.logvar.shape[0]
 
     def lookup(self, progress: torch.Tensor) -> torch.Tensor:
-        """(..., ) progress in [0, 1] -> (..., 6) log variances, linear between bin centres."""
-        x = (progress.clamp(0, 1) * self.n_bins - 0.5).clamp(0, self.n_bins - 1)
-        lo = x.floor().long().clamp(max=self.n_bins - 1)
-        hi = (lo + 1).clamp(max=self.n_bins - 1)
+        """(..., ) progress in [0, 1] -> (..., 6) log variances, linear between rows."""
+        x = (progress.clamp(0, 1) * self.n_steps - 1).clamp(0, self.n_steps - 1)
+        lo = x.floor().long().clamp(max=self.n_steps - 1)
+        hi = (lo + 1).clamp(max=self.n_steps - 1)
         w = (x - lo.to(x.dtype))[..., None]
         table = self.logvar.to(progress.dtype)
         return (1 - w) * table[lo] + w * table[hi]
@@ -44,46 +51,46 @@ def grouped(logvar: torch.Tensor) -> torch.Tensor:
     return torch.stack([var[..., :3].mean(-1), var[..., 3:6].mean(-1)], dim=-1).log()
 
 
-def _smooth(values: torch.Tensor, width: float) -> torch.Tensor:
-    """Gaussian smoothing across bins (dim 0), width in bins; edges renormalised."""
-    if width <= 0:
-        return values
-    n = values.shape[0]
-    idx = torch.arange(n, dtype=values.dtype)
-    kernel = torch.exp(-0.5 * ((idx[:, None] - idx[None]) / width) ** 2)
-    kernel = kernel / kernel.sum(1, keepdim=True)
-    return kernel @ values
-
-
-def variance_table(poses: torch.Tensor, progress: torch.Tensor, n_bins: int = 10,
-                   smooth: float = 1.0) -> VarianceTable:
-    """Per-progress-bin log variances of local poses.
+def variance_table(poses: torch.Tensor, progress: torch.Tensor, demo: torch.Tensor,
+                   n_steps: int | None = None) -> VarianceTable:
+    """Per-aligned-time-step log variances of local poses across demos.
 
     Args:
-        poses: (M, 7) local EE poses (one per demo action), metres, wxyz.
-        progress: (M,) progress of each, in (0, 1].
-        n_bins: number of progress bins.
-        smooth: Gaussian smoothing width in bins (0: none).
+        poses: (M, 7) local EE poses (one per demo action of the skill), metres, wxyz.
+        progress: (M,) skill progress of each, in (0, 1].
+        demo: (M,) the demo each pose comes from.
+        n_steps: N, the aligned steps; default the median number of poses per demo.
 
     Returns:
-        VarianceTable. Empty bins take their nearest filled neighbour's value.
+        VarianceTable with N rows, row n at progress (n + 1) / N.
+
+    Raises:
+        ValueError: shapes disagree, or fewer than 2 demos (no variance across demos).
     """
-    if poses.shape[0] != progress.shape[0]:
-        raise ValueError(f"poses {tuple(poses.shape)} and progress {tuple(progress.shape)} disagree")
-    poses = poses.to(torch.float64)
-    bins = (progress.to(torch.float64) * n_bins).ceil().long().clamp(1, n_bins) - 1
-    out = torch.full((n_bins, 6), float("nan"), dtype=torch.float64)
-    for k in range(n_bins):
-        sel = poses[bins == k]
-        if len(sel) < 2:
-            continue
-        mean = g.weighted_pose_mean(sel, torch.ones(len(sel), dtype=torch.float64))
-        tangent = g.pose_log(mean.expand_as(sel), sel)
-        out[k] = tangent.var(dim=0, unbiased=True).clamp_min(MIN_VAR).log()
-    filled = (~out.isnan().any(1)).nonzero().flatten()
-    if len(filled) == 0:
-        raise ValueError("every progress bin has fewer than 2 poses; use fewer bins or more demos")
-    for k in range(n_bins):
-        if out[k].isnan().any():
-            out[k] = out[filled[(filled - k).abs().argmin()]]
-    return VarianceTable(_smooth(out, smooth))
+    if not poses.shape[0] == progress.shape[0] == demo.shape[0]:
+        raise ValueError(f"poses {tuple(poses.shape)}, progress {tuple(progress.shape)} and demo "
+                         f"{tuple(demo.shape)} disagree")
+    ids = demo.unique()
+    if len(ids) < 2:
+        raise ValueError(f"logvar targets need at least 2 demos of the skill, got {len(ids)}")
+    poses, progress = poses.to(torch.float64), progress.to(torch.float64)
+    counts = torch.stack([(demo == d).sum() for d in ids])
+    n = int(n_steps or counts.median())
+    grid = (torch.arange(n, dtype=torch.float64) + 1) / n
+    aligned = torch.stack([_resample(poses[demo == d], progress[demo == d], grid) for d in ids], 1)  # (N, D, 7)
+    mean = g.weighted_pose_mean(aligned, torch.ones(aligned.shape[:2], dtype=torch.float64))
+    tangent = g.pose_log(mean.unsqueeze(1).expand_as(aligned), aligned)
+    return VarianceTable(tangent.var(dim=1, unbiased=True).clamp_min(MIN_VAR).log())
+
+
+def _resample(poses: torch.Tensor, progress: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """One demo's poses (S, 7) at progress ``grid`` (N,): geodesic interpolation between the
+    two nearest actions, the first or last action outside their range."""
+    order = progress.argsort()
+    poses, progress = poses[order], progress[order]
+    if len(poses) == 1:
+        return poses.expand(len(grid), 7)
+    hi = torch.searchsorted(progress.contiguous(), grid).clamp(1, len(poses) - 1)
+    lo = hi - 1
+    w = ((grid - progress[lo]) / (progress[hi] - progress[lo]).clamp_min(1e-12)).clamp(0, 1)
+    return g.interpolate(poses[lo], poses[hi], w)
