@@ -26,7 +26,9 @@ TRAIN_VERSION = 2  # 2: logvar targets per aligned time step across demos (was: 
 # evaluation code changes any result (success, steps, episode rows), batched evaluation
 # included: cells are reused by key, so an unbumped change would be reported as if it
 # had been measured.
-EVAL_VERSION = 1  # 1: batched evaluation (float64 streams, per-episode random streams)
+# 1: batched evaluation (float64 streams, per-episode random streams); 2: episodes run to
+# their step budget by default, recording success at the end as well as success once
+EVAL_VERSION = 2
 
 
 def all_versions() -> dict[str, int]:

@@ -119,3 +119,25 @@ def test_one_call_serves_envs_in_different_skills(name, skills, pick_demos, envs
         assert (together.progress[b:b + 1] - alone.progress).abs().max() <= ACTION_TOL
     # the two skills' rows really come from different streams
     assert not torch.allclose(together.poses[0], together.poses[1])
+
+
+def test_success_once_and_success_at_end(pick_demos):
+    """A replayed demo succeeds; run to the budget it records the step of its first success
+    (where a stop-at-success run ends) and info["success"] at its last step."""
+    spec = get_task("PickCube")
+    demo = pick_demos.demos[0]
+    policy = DemoReplayPolicy(demo)
+    env = make_envs(spec, 1)
+    try:
+        stopped = run_episodes(spec, env, policy, [demo.seed], RolloutConfig())[0]
+        full = run_episodes(spec, env, policy, [demo.seed], RolloutConfig(stop_on_success=False))[0]
+        at_first = run_episodes(spec, env, policy, [demo.seed],
+                                RolloutConfig(stop_on_success=False, max_steps=stopped.steps))[0]
+    finally:
+        env.close()
+    assert stopped.success and stopped.success_at_end is None and stopped.success_step == stopped.steps
+    assert full.success and full.success_step == stopped.steps
+    assert full.steps == spec.max_episode_steps > stopped.steps  # ran on past its success
+    assert isinstance(full.success_at_end, bool)
+    assert torch.equal(full.trajectory[:stopped.steps + 1], stopped.trajectory)  # the same episode, longer
+    assert at_first.success_at_end is True and at_first.steps == stopped.steps

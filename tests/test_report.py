@@ -49,8 +49,9 @@ def results(tmp_path_factory):
         if i == len(plan.cells) - 1:
             continue  # one cell never ran: missing
         wins = round(rate(cell) * 10)
-        rows = [dict(episode=k, seed=s, success=k < wins, steps=50, wall_time=1.0, skill_timeouts=[])
-                for k, s in enumerate(cell.eval_seeds)]
+        # the episode that succeeded last fails again before its end: one fewer success at the end
+        rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins - 1, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
         write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
     return suite, plan, suite_dir, root
 
@@ -65,6 +66,9 @@ def test_main_table_means_std_and_marks(results):
     assert both.mean == pytest.approx((0.65 + 0.55) / 2) and both.episodes == 40
     failed = r.stat("object_frame", ["OpenDrawer"], 5)
     assert failed.failed == 1 and failed.episodes == 10 and failed.text().endswith("*")
+    at_end = r.stat("msg:flow:exponential", ["PickCube"], 5, metric="success_at_end")
+    assert at_end.mean == pytest.approx(0.55) and (at_end.lo, at_end.hi) == pytest.approx(wilson_interval(11, 20))
+    assert main_table(r, 5, metric="success_at_end").loc["msg:flow:exponential", "PickCube"].startswith("0.55 ± 0.05 [")
     table = main_table(r, 5)
     assert list(table.columns) == ["PickCube", "OpenDrawer", "single-object avg", "multi-object avg", "all tasks"]
     assert table.loc["msg:flow:exponential", "PickCube"].startswith("0.65 ± 0.05 [")
@@ -91,7 +95,7 @@ def test_report_files(results):
     suite, plan, suite_dir, root = results
     md_path, html_path = write_report(suite, suite_dir, root / "reports")
     md, html = md_path.read_text(), html_path.read_text()
-    for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)", "## Ablation deltas (10 demos)",
+    for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)", "## Success at the end (5 demos)", "## Ablation deltas (10 demos)",
                     "## Data scaling", "## Failed and missing cells"):
         assert section in md, section
     assert "ValueError: a real error" in md and "missing" in md

@@ -58,7 +58,10 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))}; "
         f"seeds: {', '.join(map(str, s.seeds))}; {s.eval.episodes} episodes per cell ({split})\n"
         f"- training: {_budget(s)}\n"
-        "- success is ManiSkill's own `info[\"success\"]`. Each entry: mean [95% interval] "
+        "- success is ManiSkill's own `info[\"success\"]` at any step of the episode (success once; "
+        + ("episodes end at their first success, so success at the end is not measured). " if s.eval.stop_on_success
+           else "episodes run to the task's step budget, and success at the end has its own table). ")
+        + "Each entry: mean [95% interval] "
         "(n = episodes behind it): Wilson for one task, bootstrap (episodes resampled within seeds) for "
         "averages over tasks (Wilson where every episode agrees) and for deltas; ± is the std over seeds "
         "where there are several. "
@@ -75,6 +78,12 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         if warning:
             body = warning + "\n\n" + body
         out.append((f"Methods x tasks ({n} demos)", body, [plots.success_bars(r, n, figdir / f"success_{n}.png")]))
+        if r.at_end:
+            out.append((f"Success at the end ({n} demos)",
+                        "ManiSkill's other convention: `info[\"success\"]` at the episode's last step, the episode "
+                        "run to its step budget whatever happened before. The table above counts success at any "
+                        "step (success once), the headline.\n\n"
+                        + markdown_table(main_table(r, n, metric="success_at_end"), "method"), []))
         cw = composer_weighting_table(r, n)
         if cw is not None:
             out.append((f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), []))

@@ -18,6 +18,10 @@ from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 
+#: The two success conventions of ManiSkill: at any step (the headline, as in RLBench where
+#: an episode ends on success) and at the episode's last step.
+METRICS = {"success": "success once", "success_at_end": "success at the end"}
+
 ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "ode_steps", "eta",
                     "normalise_weights", "particles")
 
@@ -63,11 +67,14 @@ class Results:
         self.table = collect_table(suite_dir, plan)  # every cell verified: ChecksumError names a damaged file
         self.methods = {c.method.label(): c.method for c in plan.cells}
         self.episodes: dict[str, np.ndarray] = {}
+        self.at_end: dict[str, np.ndarray] = {}  # cells whose episodes ran to their budget
         self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
+                if "success_at_end" in ep and ep["success_at_end"].notna().all():
+                    self.at_end[key] = ep["success_at_end"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:
                     self.frames[key] = ep.filter(like="frame_")
         self.variations = list(plan.suite.variations)
@@ -82,21 +89,24 @@ class Results:
     def demo_counts(self) -> list[int]:
         return sorted(set(int(n) for n in self.table["demos"]))
 
-    def stat(self, method: str, tasks: list[str], demos: int, variation: str | None = None) -> Stat:
-        """``variation``: an evaluation scene by name; default: the suite's first."""
+    def stat(self, method: str, tasks: list[str], demos: int, variation: str | None = None,
+             metric: str = "success") -> Stat:
+        """``variation``: an evaluation scene by name; default: the suite's first. ``metric``:
+        a key of :data:`METRICS`; a cell without it (stopped at success) counts as missing."""
         variation = variation or self.variations[0]
+        episodes = self.episodes if metric == "success" else self.at_end
         rows = self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
                           & (self.table["demos"] == demos) & (self.table["variation"] == variation)]
         groups, per_seed, n = [], [], 0
         for task in tasks:
             t = rows[rows["task"] == task]
-            seeds = [self.episodes[k] for k in t["key"] if k in self.episodes]
+            seeds = [episodes[k] for k in t["key"] if k in episodes]
             if seeds:
                 groups.append(seeds)
                 n += sum(len(e) for e in seeds)
         for seed in sorted(set(rows["seed"])):  # the std over seeds of the task-averaged rate
             s = rows[rows["seed"] == seed]
-            rates = [self.episodes[k].mean() for k in s["key"] if k in self.episodes]
+            rates = [episodes[k].mean() for k in s["key"] if k in episodes]
             if len(rates) == len(tasks):
                 per_seed.append(np.mean(rates))
         mean, lo, hi = bootstrap_mean_ci(groups)
@@ -107,22 +117,24 @@ class Results:
             lo, hi = wilson_interval(int(pooled.sum()), len(pooled))
         return Stat(mean, lo, hi, float(np.std(per_seed)) if len(per_seed) > 1 else 0.0, n, len(per_seed),
                     failed=int((rows["status"] == FAILED).sum()),
-                    missing=int((~rows["status"].isin([DONE, FAILED])).sum()))
+                    missing=int((~rows["status"].isin([DONE, FAILED])).sum()
+                                + sum(k not in episodes for k in rows.loc[rows["status"] == DONE, "key"])))
 
 
-def main_table(r: Results, demos: int) -> pd.DataFrame:
-    """Methods x tasks (Tab. I), plus single-/multi-object and overall averages."""
+def main_table(r: Results, demos: int, metric: str = "success") -> pd.DataFrame:
+    """Methods x tasks (Tab. I), plus single-/multi-object and overall averages, of one of
+    :data:`METRICS`."""
     tasks = r.tasks
     groups = {"single-object avg": [t for t in tasks if not multi_object(t)],
               "multi-object avg": [t for t in tasks if multi_object(t)]}
     out = {}
     for label in r.methods:
-        row = {t: r.stat(label, [t], demos).text() for t in tasks}
+        row = {t: r.stat(label, [t], demos, metric=metric).text() for t in tasks}
         for name, ts in groups.items():
             if ts and len(tasks) > 1:
-                row[name] = r.stat(label, ts, demos).text(with_std=False)
+                row[name] = r.stat(label, ts, demos, metric=metric).text(with_std=False)
         if all(groups.values()):  # both kinds present: the overall average says something new
-            row["all tasks"] = r.stat(label, tasks, demos).text(with_std=False)
+            row["all tasks"] = r.stat(label, tasks, demos, metric=metric).text(with_std=False)
         out[label] = row
     return pd.DataFrame.from_dict(out, orient="index")
 

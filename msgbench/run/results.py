@@ -58,11 +58,18 @@ def verify_cell(suite_dir: Path, key: str, suite: str | None = None) -> None:
 
 
 def metrics(cell: Cell, rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    """Success once (the headline) and, where the episodes ran to their budget, success at
+    the end, each with a Wilson interval."""
     wins, n = sum(r["success"] for r in rows), len(rows)
     lo, hi = wilson_interval(wins, n)
-    return dict(cell.describe(), status=DONE, episodes=n, successes=wins, success=wins / n if n else 0.0,
-                ci95=[lo, hi], mean_steps=sum(r["steps"] for r in rows) / max(n, 1), eval_seconds=seconds,
-                streams=[[s.id for s in skill] for skill in cell.streams])
+    out = dict(cell.describe(), status=DONE, episodes=n, successes=wins, success=wins / n if n else 0.0,
+               ci95=[lo, hi], mean_steps=sum(r["steps"] for r in rows) / max(n, 1), eval_seconds=seconds,
+               streams=[[s.id for s in skill] for skill in cell.streams])
+    ends = [r.get("success_at_end") for r in rows]
+    if n and all(e is not None for e in ends):
+        at_end = sum(map(bool, ends))
+        out.update(successes_at_end=at_end, success_at_end=at_end / n, ci95_at_end=list(wilson_interval(at_end, n)))
+    return out
 
 
 def write_cell(suite_dir: Path, cell: Cell, result: dict[str, Any], seconds: float,
@@ -150,7 +157,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
             rows.append(dict(cell.describe(), status=MISSING))
     cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
             "particles", "status",
-            "episodes", "successes", "success", "ci95", "mean_steps", "eval_seconds", "key", "error",
+            "episodes", "successes", "success", "ci95", "success_at_end", "mean_steps", "eval_seconds", "key", "error",
             "commit", "dirty"]
     df = pd.DataFrame(rows)
     for c in cols:

@@ -147,7 +147,8 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
     size = batch_size(ev.get("batch"), len(seeds), camera=source is not None)
     camera = bool(cell.trace_camera) and cell.trace_episodes > 0
     cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                        max_steps=ev["max_steps"], record_objects=True, record_chunks=True, record_scene=True,
+                        max_steps=ev["max_steps"], stop_on_success=ev.get("stop_on_success", False),
+                        record_objects=True, record_chunks=True, record_scene=True,
                         record_camera=camera)  # for the traced episodes only (``record=``)
     rows, traces, envs, rendered, timing = [], {}, None, False, LoopTiming()
     try:
@@ -167,7 +168,8 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
             episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced,
                                     timing=timing)
             for i, ep in enumerate(episodes):
-                rows.append(dict(episode=start + i, seed=ep.seed, success=bool(ep.success), steps=int(ep.steps),
+                rows.append(dict(episode=start + i, seed=ep.seed, success=bool(ep.success),
+                                 success_at_end=ep.success_at_end, success_step=ep.success_step, steps=int(ep.steps),
                                  wall_time=float(ep.wall_time), skill_timeouts=list(map(int, ep.skill_timeouts))))
                 if source is not None:
                     rows[-1].update(source.episode_errors(i))

@@ -188,6 +188,8 @@ class EvalOptions(Strict):
     max_steps: int | None = Field(None, ge=1, description="cap on env steps; default: the task's budget")
     frames: Literal["skill_start", "every_chunk"] = "skill_start"
     skill_timeouts: bool = True
+    stop_on_success: bool = Field(False, description="end an episode at its first success: fewer steps, but "
+                                  "success at the end (the episode's last step) is then not measured")
     batch: int | None = Field(None, ge=1, description="episodes run together in one worker; default: all the "
                               "cell's episodes, capped (run.stages.MAX_BATCH). Results do not depend on it")
 

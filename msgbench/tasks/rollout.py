@@ -85,7 +85,10 @@ class Episode:
     """One evaluation episode (one row of a batch; see run_episodes).
 
     Attributes:
-        seed: reset seed. success: ManiSkill's own info["success"], at any step.
+        seed: reset seed. success: ManiSkill's own info["success"] at any step ("success
+            once", the headline). success_at_end: info["success"] at the episode's last step
+            (ManiSkill's other convention); None when the episode stopped at its first success.
+        success_step: the number of steps taken when info["success"] first held; None if never.
         steps: env steps taken. wall_time: seconds from the batch's start to this
             episode's end (episodes of one batch share the clock).
         skill_timeouts: skill ids whose timeout fired, in order.
@@ -113,6 +116,8 @@ class Episode:
     skill: torch.Tensor
     calls: list[int]
     diagnostics: list[dict[str, Any]]
+    success_at_end: bool | None = None
+    success_step: int | None = None
     objects: dict[str, torch.Tensor] | None = None
     chunks: list[Chunk] | None = None
     scene_meshes: dict | None = None
@@ -120,8 +125,9 @@ class Episode:
     camera: list | None = None
 
     def summary(self) -> dict[str, Any]:
-        return dict(seed=self.seed, success=self.success, steps=self.steps,
-                    wall_time=self.wall_time, skill_timeouts=list(self.skill_timeouts))
+        return dict(seed=self.seed, success=self.success, success_at_end=self.success_at_end,
+                    success_step=self.success_step, steps=self.steps, wall_time=self.wall_time,
+                    skill_timeouts=list(self.skill_timeouts))
 
 
 @dataclasses.dataclass
@@ -182,9 +188,10 @@ class _Record:
         if self.cam:
             self.images.append(self.sm.camera_image(self.env))
 
-    def episode(self, seed: int, success: bool, wall: float) -> Episode:
+    def episode(self, seed: int, success: bool, wall: float, at_end: bool | None, first: int | None) -> Episode:
         return Episode(
-            seed=seed, success=success, steps=len(self.grips), wall_time=wall, skill_timeouts=self.timeouts,
+            seed=seed, success=success, success_at_end=at_end, success_step=first,
+            steps=len(self.grips), wall_time=wall, skill_timeouts=self.timeouts,
             trajectory=torch.stack(self.traj),
             gripper=torch.stack(self.grips) if self.grips else torch.zeros(0),
             skill=torch.stack(self.skills) if self.skills else torch.zeros(0, dtype=torch.long),
@@ -246,6 +253,8 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     clock = torch.zeros(B, dtype=torch.long)
     grip = torch.full((B,), GRIPPER_OPEN, dtype=DTYPE)
     success = torch.zeros(B, dtype=torch.bool)
+    at_end = torch.zeros(B, dtype=torch.bool)  # info["success"] at each env's latest step
+    first = torch.zeros(B, dtype=torch.long)  # steps taken at the first success (0: none yet)
     active = torch.ones(B, dtype=torch.bool)
     wall = torch.zeros(B, dtype=torch.float64)
     last = spec.n_skills - 1
@@ -291,6 +300,9 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
                 recs[b].grips.append(grip[b].clone())
                 recs[b].skills.append(skill[b].clone())
                 recs[b].pose(ee[b].clone(), objects)
+            succ = succ & active  # an ended env is not stepped; its record stays frozen
+            first[succ & ~success] = t  # lockstep: every stepping env has taken t steps
+            at_end[active] = succ[active]
             success |= succ
             ended = truncated | (success if config.stop_on_success else torch.zeros_like(success))
             ended &= active
@@ -317,7 +329,10 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
             for name, pose in source.read(envs, names, advance.tolist()).items():
                 held[name][advance] = pose
     wall[active] = time.perf_counter() - t0
-    return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b])) for b in everyone]
+    measured_end = not config.stop_on_success
+    return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b]),
+                            bool(at_end[b]) if measured_end else None, int(first[b]) or None)
+            for b in everyone]
 
 
 def _objects(spec: TaskSpec, envs, names: list[str], recs: list[_Record], rows: list[int]) -> dict:
