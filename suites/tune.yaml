@@ -1,0 +1,27 @@
+# Inference options chosen on validation seeds: benchmarks/tune.py suites/tune.yaml.
+# The defaults in code (suite/schema.py Method, compose/config.py) cite its output,
+# docs/tuning/tune.json. Two multi-object tasks, where composition matters most.
+name: tune
+description: >-
+  The inference-option grid (eta and mcmc_steps of flow + MCMC, ode_steps of flow
+  composition, particles of particle weighting) on validation seeds.
+tasks: [PickCube, StackCube]
+demos: [10]
+seeds: [0]
+methods:
+  - grid:
+      eta: [0.003, 0.01, 0.03, 0.1]
+      mcmc_steps: [1, 3]
+    composer: mcmc
+    weighting: exponential
+  - grid:
+      ode_steps: [5, 10, 20]
+    composer: flow
+    weighting: exponential
+  - grid:
+      particles: [4, 8, 16]
+    composer: flow
+    weighting: particle_2d
+eval:
+  episodes: 20
+  split: val
