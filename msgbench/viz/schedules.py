@@ -9,8 +9,8 @@ Args:
         ``logvar`` fill panel (c), ``particle`` panel (d); schedule names (``exponential``,
         ...) add their recorded weights as dots on panel (a).
     demo_targets: panel (b), skill label -> that skill's log-variance tables (source
-        first), each (n_bins, 6) or (n_bins, 2) in world units at bin centres
-        ``(k + 0.5) / n_bins`` of progress: the logvar training targets. Read them from
+        first), each (N, 6) or (N, 2) in world units, row n at progress (n + 1) / N (the
+        aligned time steps of ``policy.variance``): the logvar training targets. Read them from
         stream checkpoints with :func:`demo_targets_from_checkpoints`.
     title: the figure title.
 
@@ -71,11 +71,11 @@ def demo_weights(tables: Sequence[np.ndarray]) -> np.ndarray:
     """Source weights from one skill's demo log-variance tables.
 
     Args:
-        tables: per stream (source first), (n_bins, 6) or (n_bins, 2) world-unit log
+        tables: per stream (source first), (N, 6) or (N, 2) world-unit log
             variances of [x, y, z, rx, ry, rz] (or grouped position, rotation).
 
     Returns:
-        (n_bins, 2) the source's position and rotation weight, ``w ∝ exp(-psi)`` over
+        (N, 2) the source's position and rotation weight, ``w ∝ exp(-psi)`` over
         streams with psi grouped as the log of the mean variance: frame-invariant, so no
         frame pose is needed.
     """
@@ -86,7 +86,7 @@ def demo_weights(tables: Sequence[np.ndarray]) -> np.ndarray:
             var = np.exp(t)
             t = np.log(np.stack([var[:, :3].mean(-1), var[:, 3:].mean(-1)], -1))
         grouped.append(t)
-    psi = np.stack(grouped, 0)  # (F, n_bins, 2)
+    psi = np.stack(grouped, 0)  # (F, N, 2)
     w = np.exp(-(psi - psi.min(0, keepdims=True)))
     return (w / w.sum(0, keepdims=True))[0]
 
@@ -100,7 +100,7 @@ def demo_targets_from_checkpoints(paths: Sequence[Path], skill_names: Sequence[s
         skill_names: labels for skill indices 0, 1, ... (default ``skill<k>``).
 
     Returns:
-        skill label -> list of (n_bins, 6) tables, for ``plot_weight_schedules(demo_targets=...)``.
+        skill label -> list of (N, 6) tables, for ``plot_weight_schedules(demo_targets=...)``.
     """
     from safetensors import safe_open
 
@@ -187,7 +187,7 @@ def plot_weight_schedules(out_png: Path, *, traces: Mapping[str, Sequence[Path]]
                 continue
             w = demo_weights(tables)
             n = w.shape[0]
-            x = (np.arange(n) + 0.5) / n
+            x = (np.arange(n) + 1) / n  # row n of a logvar table sits at progress (n + 1) / N (policy.variance)
             for g, group in enumerate(PLOTTED_GROUPS):
                 ax.plot(x, w[:, g], LINESTYLES[group], color=colours[skill], marker=".", label=f"{skill} {group[:3]}")
         ax.legend(fontsize=7)
