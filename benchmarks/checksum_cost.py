@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 from msgbench.checksum import verify_folder
-from msgbench.data.demos import cache_root
-from msgbench.policy.checkpoint import verify_checkpoint
-from msgbench.run.results import read_events
+from msgbench.cache import cache_root
+from msgbench.policy.checkpoint_header import verify_checkpoint
+from msgbench.results import read_events
 
 
 def main() -> None:

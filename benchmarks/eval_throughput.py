@@ -29,7 +29,7 @@ from types import SimpleNamespace
 import torch
 from rollout_overhead import raw_steps
 
-from msgbench.data.demos import get_demos
+from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams, msg_streams
 from msgbench.policy.store import get_stream

@@ -14,14 +14,14 @@ import time
 
 import torch
 
-from msgbench.data.demos import get_demos
+from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import BASELINES, baseline_streams
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
-from msgbench.report.stats import wilson_interval
+from msgbench.stats import wilson_interval
 from msgbench.tasks.env import make_env
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episode

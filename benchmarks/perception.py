@@ -133,7 +133,7 @@ def main() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    from msgbench.data.demos import get_demos
+    from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import get_task
 
     spec = get_task(args.task)

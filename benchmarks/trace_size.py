@@ -25,7 +25,7 @@ from pathlib import Path
 def measure(task: str, root: Path) -> list[dict]:
     import torch
 
-    from msgbench.data.demos import get_demos
+    from msgbench.tasks.recording import get_demos
     from msgbench.policy.replay import DemoReplayPolicy
     from msgbench.tasks.env import make_env
     from msgbench.tasks.registry import get_task

@@ -101,7 +101,8 @@ def demos(
     """
     from rich.progress import Progress
 
-    from msgbench.data.demos import DemoFileError, get_demos
+    from msgbench.data.demos import DemoFileError
+    from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import UnknownTaskError, get_task
 
     try:
@@ -140,7 +141,7 @@ def train(
     import torch
     from rich.progress import Progress
 
-    from msgbench.data.demos import get_demos
+    from msgbench.tasks.recording import get_demos
     from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
     from msgbench.policy.store import get_stream, stream_path
     from msgbench.policy.stream import StreamConfig
@@ -160,7 +161,7 @@ def train(
         typer.echo(f"error: --streams must be msg or one of {', '.join(BASELINES)}, got {streams!r}", err=True)
         raise typer.Exit(2)
     from msgbench.data.demos import DemoFileError
-    from msgbench.policy.checkpoint import CheckpointError
+    from msgbench.policy.checkpoint_header import CheckpointError
 
     torch.set_num_threads(1)  # one core per process: two threads were several times slower here
     cfg, train_cfg = StreamConfig(), TrainConfig(steps=steps, seed=seed)
@@ -344,7 +345,7 @@ def report(
     are marked.
     """
     from msgbench.checksum import ChecksumError
-    from msgbench.policy.checkpoint import CheckpointError
+    from msgbench.policy.checkpoint_header import CheckpointError
     from msgbench.report.build import write_report
     from msgbench.report.tables import Results, commit_lines
     from msgbench.suite.plan import make_plan

@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from msgbench import versions
+
 PACKAGES = ("torch", "mani-skill", "sapien", "numpy")
 SOURCE = Path(__file__).resolve().parents[1]  # the checkout msgbench is imported from
 
@@ -83,8 +85,6 @@ def machine() -> dict[str, Any]:
 
 def provenance() -> dict[str, Any]:
     """Everything above, for one record (the git state is read afresh each time)."""
-    from msgbench import versions
-
     return dict(git=git_state(), packages=packages(), code_versions=versions.all_versions(), machine=machine())
 
 

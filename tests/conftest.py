@@ -26,7 +26,7 @@ def demo_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def pick_demos(demo_cache):
     """Three real PickCube expert demos (seeds 0, 1, 2), recorded in ManiSkill."""
-    from msgbench.data.demos import get_demos
+    from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import get_task
 
     return get_demos(get_task("PickCube"), 3, 0, root=demo_cache)

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from msgbench.data.dataset import stream_samples
-from msgbench.data.demos import DemoFileError, get_demos, load_demo_set
+from msgbench.data.demos import DemoFileError, load_demo_set
+from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import segment_by_gripper, spans
 from msgbench.policy.replay import DemoReplayPolicy
 from msgbench.tasks.env import make_env

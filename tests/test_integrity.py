@@ -17,8 +17,10 @@ from msgbench.policy.train import build_stream
 from msgbench.provenance import PACKAGES, SOURCE, provenance
 from msgbench.report.build import write_report
 from msgbench.report.tables import Results, commit_lines, provenance_warning
-from msgbench.run.artefacts import local_file, local_folder, write_file
-from msgbench.run.results import CORRUPT, DONE, cell_dir, cell_status, write_cell
+from msgbench.atomic import write_file
+from msgbench.run.artefacts import local_file, local_folder
+from msgbench.results import CORRUPT, DONE, cell_dir, cell_status
+from msgbench.run.results import write_cell
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan
 from tests.test_policy_parts import TINY, synthetic_samples

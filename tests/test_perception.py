@@ -19,7 +19,7 @@ from msgbench.perception.dinov2 import Dinov2, Dinov2Config, load_dinov2, random
 from msgbench.perception.fit import kabsch, kabsch_batch, ransac_rigid
 from msgbench.perception.match import match, vote
 from msgbench.perception.metrics import frame_error
-from msgbench.perception.textures import object_texture
+from msgbench.tasks.textures import object_texture
 from msgbench.tasks.variation import Variation
 
 

@@ -25,7 +25,7 @@ def renderer():
 
 @pytest.fixture(scope="module")
 def stack_demos(demo_cache):
-    from msgbench.data.demos import get_demos
+    from msgbench.tasks.recording import get_demos
 
     return get_demos(get_task("StackCube"), 1, 0, root=demo_cache)
 

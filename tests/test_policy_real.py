@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from msgbench.data.dataset import stream_samples
-from msgbench.data.demos import get_demos
+from msgbench.tasks.recording import get_demos
 from msgbench.policy.baselines import baseline_streams
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream

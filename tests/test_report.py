@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from msgbench.report.build import write_report
-from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.report.tables import Results, ablation_table, main_table, scaling_data
 from msgbench.run.results import write_cell, write_failure
 from msgbench.suite import load_suite

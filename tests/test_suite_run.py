@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from msgbench.checksum import verify_folder
-from msgbench.run.results import read_events
+from msgbench.results import read_events
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 

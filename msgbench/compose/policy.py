@@ -15,7 +15,7 @@ from msgbench.compose import kernels
 from msgbench.compose.composers import ComposeConfig, compose
 from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
-from msgbench.data.dataset import resolve_frame
+from msgbench.frames import resolve_frame
 from msgbench.policy import rng
 from msgbench.policy.api import Chunk, episode_rows
 from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs

@@ -3,10 +3,8 @@
 The frame pose of each sample is read the way the rollout reads it (DESIGN.md):
 ``skill_start`` holds every frame at its pose at the skill's first step (the EE
 frame is the EE pose there); ``every_chunk`` re-reads object frames at the sample's
-own step, as the rollout does at every chunk.
-
-Frame names: a task frame ("cube"), "EE", "world" (the identity: the global-frame
-baseline) or "acpl:<frame>" (ACPL's oriented frame at that object).
+own step, as the rollout does at every chunk. Frame names and their resolution:
+:mod:`msgbench.frames`.
 """
 
 from __future__ import annotations
@@ -19,33 +17,7 @@ import torch
 import msgbench.geometry as g
 from msgbench.data.demos import Demo
 from msgbench.data.skills import progress, spans
-from msgbench.tasks.spec import EE_FRAME
-
-FRAME_RULES = ("skill_start", "every_chunk")
-WORLD_FRAME = "world"
-ACPL_PREFIX = "acpl:"
-
-
-def base_frames(name: str) -> list[str]:
-    """The held frames a (possibly derived) frame is computed from."""
-    if name == WORLD_FRAME:
-        return []
-    if name.startswith(ACPL_PREFIX):
-        return [name[len(ACPL_PREFIX):], EE_FRAME]
-    return [name]
-
-
-def resolve_frame(name: str, held: dict[str, torch.Tensor]) -> torch.Tensor:
-    """World pose (B, 7) of frame ``name`` from the held frame poses (name -> (B, 7))."""
-    if name == WORLD_FRAME:
-        ref = next(iter(held.values()))
-        return g.identity_pose(ref.shape[0], dtype=ref.dtype)
-    if name.startswith(ACPL_PREFIX):
-        obj = name[len(ACPL_PREFIX):]
-        return g.acpl_frame(held[obj], held[EE_FRAME][..., :3])
-    if name not in held:
-        raise KeyError(f"frame {name!r} is not held; held frames: {sorted(held)}")
-    return held[name]
+from msgbench.frames import EE_FRAME, FRAME_RULES, base_frames, resolve_frame
 
 
 @dataclasses.dataclass

@@ -8,8 +8,9 @@
   Kabsch inside RANSAC.
 - :mod:`~msgbench.perception.source`: :class:`KeypointFrameSource`, a rollout FrameSource.
 - :mod:`~msgbench.perception.metrics`: ``frame_error`` up to an object's symmetry.
-- :mod:`~msgbench.perception.textures`, :mod:`~msgbench.perception.scene`: textured
-  objects, held-out instances, clutter and environment variants (variation options).
+
+The scenes it is studied in (textured objects, held-out instances, clutter, environment
+variants) are the simulator's: :mod:`msgbench.tasks.scene_variants`.
 
 Importing this package imports none of these (nor ManiSkill, OpenCV or timm).
 """

@@ -16,6 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
+from msgbench.perception.dino import load_dino
+
 
 class Backbone(Protocol):
     name: str
@@ -97,7 +99,5 @@ def make_backbone(name: str, **kwargs) -> Backbone:
     if name == "sift":
         return SiftBackbone(**kwargs)
     if name == "dino":
-        from msgbench.perception.dino import load_dino
-
         return load_dino(**kwargs)
     raise ValueError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")

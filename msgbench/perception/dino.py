@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from msgbench.cache import cache_root
+
 WEIGHTS_ENV = "MSGBENCH_DINO_WEIGHTS"
 DEFAULT_FOLDER = "dinov2-small"
 HF_REPO = "facebook/dinov2-small"
@@ -35,8 +37,6 @@ class MissingWeightsError(FileNotFoundError):
 
 
 def default_weights_path() -> Path:
-    from msgbench.data.demos import cache_root
-
     return cache_root() / "weights" / DEFAULT_FOLDER
 
 

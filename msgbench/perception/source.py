@@ -38,6 +38,7 @@ from msgbench.perception.reference import (
     ObjectReference,
     build_reference,
 )
+from msgbench.tasks.env import make_env
 
 TABLE_HEIGHT = 0.0  # world z of the table top in every msgbench task
 
@@ -165,8 +166,6 @@ class KeypointFrameSource:
         Raises:
             RuntimeError: the re-rendered frame does not reproduce the demo's first state.
         """
-        from msgbench.tasks.env import make_env
-
         camera = camera or CameraConfig()
         warm_renderer()
         bb = make_backbone(backbone, **(backbone_options or {})) if isinstance(backbone, str) else backbone

@@ -13,9 +13,12 @@ The first two ARE MSG streams used alone, so they share MSG's training cache.
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
-from msgbench.data.dataset import ACPL_PREFIX, WORLD_FRAME
-from msgbench.tasks.spec import EE_FRAME, TaskSpec
+from msgbench.frames import ACPL_PREFIX, EE_FRAME, WORLD_FRAME
+
+if TYPE_CHECKING:  # for annotations only: the policy layer imports nothing of the simulator's
+    from msgbench.tasks.spec import TaskSpec
 
 BASELINES = ("start_frame", "object_frame", "acpl", "global")
 

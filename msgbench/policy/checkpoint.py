@@ -1,33 +1,27 @@
 """Stream checkpoints: one safetensors file holding weights and, in its metadata, everything
 else DESIGN.md lists: config, normalisation, prior, frame name, skill, format version, and
-the file's own SHA-256 (:mod:`msgbench.checksum`), verified by every read."""
+the file's own SHA-256 (:mod:`msgbench.checksum`), verified by every read. Reading the
+metadata alone, without the model: :mod:`msgbench.policy.checkpoint_header`."""
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
+from safetensors.torch import load, save_file
 
-from msgbench.checksum import ChecksumError, placeholder, seal_blob, verify_blob
+from msgbench.atomic import atomic_file
+from msgbench.checksum import placeholder, seal_blob
+from msgbench.policy.checkpoint_header import FORMAT_VERSION, CheckpointError, read_metadata, read_verified
 from msgbench.policy.priors import MixtureData
 from msgbench.policy.stream import StreamConfig, StreamModel
 from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import VarianceTable
 
-FORMAT_VERSION = 2  # 2: the file carries its SHA-256 (msgbench_sha256)
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupt, or does not match this version of msgbench."""
-
 
 def save_stream(model: StreamModel, path: Path, extra: dict | None = None) -> Path:
     """Write ``model`` to ``path`` (a .safetensors file), atomically (temporary name, then rename)."""
-    from safetensors.torch import save_file
-
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     tensors["variance.logvar"] = model.variance.logvar.contiguous()
     if model.mixture is not None:
@@ -40,55 +34,10 @@ def save_stream(model: StreamModel, path: Path, extra: dict | None = None) -> Pa
         mixture_pos_std=None if model.mixture is None else model.mixture.pos_std,
         extra=extra or {},
     )
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    save_file(tensors, str(tmp), metadata={"msgbench": json.dumps(meta), **placeholder()})
-    tmp.write_bytes(seal_blob(tmp.read_bytes()))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"msgbench": json.dumps(meta), **placeholder()})
+        tmp.write_bytes(seal_blob(tmp.read_bytes()))
     return path
-
-
-def fix_hint(path: Path) -> str:
-    return f"delete {path} and rerun (msgbench run retrains it by itself)"
-
-
-def verify_checkpoint(blob: bytes, path: Path | str) -> str:
-    """Check a checkpoint's bytes against the SHA-256 they carry; returns the digest.
-
-    Raises:
-        CheckpointError: the bytes are damaged, truncated, or carry no digest.
-    """
-    try:
-        return verify_blob(blob, path, fix_hint(Path(path)))
-    except ChecksumError as e:
-        raise CheckpointError(str(e)) from None
-
-
-def _read_verified(path: Path) -> bytes:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    blob = path.read_bytes()
-    verify_checkpoint(blob, path)
-    return blob
-
-
-def read_metadata(path: Path, blob: bytes | None = None) -> dict:
-    """The msgbench metadata of a checkpoint (its bytes verified), without loading weights."""
-    from msgbench.checksum import read_header
-
-    path = Path(path)
-    blob = _read_verified(path) if blob is None else blob
-    try:
-        raw = (read_header(blob, str(path))[1].get("__metadata__") or {}).get("msgbench")
-    except ChecksumError as e:
-        raise CheckpointError(str(e)) from None
-    if raw is None:
-        raise CheckpointError(f"{path}: not a msgbench stream checkpoint (no msgbench metadata)")
-    meta = json.loads(raw)
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {meta.get('format_version')}, this msgbench "
-                              f"reads format {FORMAT_VERSION}; retrain the stream")
-    return meta
 
 
 def load_stream(path: Path) -> StreamModel:
@@ -98,9 +47,7 @@ def load_stream(path: Path) -> StreamModel:
         CheckpointError: missing or damaged file (its SHA-256 differs), another format
             version, or weights that do not fit the stored config.
     """
-    from safetensors.torch import load
-
-    blob = _read_verified(path)  # read once: the bytes checked are the bytes loaded
+    blob = read_verified(path)  # read once: the bytes checked are the bytes loaded
     meta = read_metadata(path, blob)
     try:
         tensors = load(blob)

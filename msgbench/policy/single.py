@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 import msgbench.geometry as g
-from msgbench.data.dataset import resolve_frame
+from msgbench.frames import resolve_frame
 from msgbench.policy import rng
 from msgbench.policy.api import Chunk, episode_rows
 from msgbench.policy.stream import StreamModel

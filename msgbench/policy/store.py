@@ -8,14 +8,13 @@ training code's version (``versions.TRAIN_VERSION``).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 from msgbench import versions
+from msgbench.cache import cache_root, content_key
 from msgbench.data.dataset import stream_samples
-from msgbench.data.demos import DemoSet, cache_root
+from msgbench.data.demos import DemoSet
 from msgbench.policy.baselines import StreamChoice
 from msgbench.policy.checkpoint import FORMAT_VERSION, load_stream, save_stream
 from msgbench.policy.stream import StreamConfig, StreamModel
@@ -30,7 +29,7 @@ def stream_key(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: Stre
     payload = dict(format=FORMAT_VERSION, code=versions.TRAIN_VERSION, demos=demo_key, task=task, skill=choice.skill,
                    frame=choice.frame, context=list(choice.context), config=cfg.to_dict(),
                    train=train.to_dict())
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    return content_key(payload)
 
 
 def stream_path(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: StreamConfig,

@@ -26,7 +26,7 @@ from msgbench.report.tables import (
     scaling_data,
     transfer_table,
 )
-from msgbench.run.results import retry_counts
+from msgbench.results import retry_counts
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Suite
 

@@ -6,6 +6,11 @@ from pathlib import Path
 
 import pandas as pd
 
+from msgbench.results import cell_dir
+from msgbench.tasks.registry import get_task
+from msgbench.viz.schedules import demo_targets_from_checkpoints, plot_weight_schedules
+from msgbench.viz.trace import find_traces
+
 
 def _plt():
     import matplotlib
@@ -69,17 +74,6 @@ def scaling(df: pd.DataFrame, path: Path, budget: str) -> Path | None:
 
 def weight_schedules(r, figdir: Path) -> list[Path]:
     """One four-panel weight figure per task that has recorded MSG traces."""
-    try:
-        from msgbench.viz.schedules import (
-            demo_targets_from_checkpoints,
-            plot_weight_schedules,
-        )
-        from msgbench.viz.trace import find_traces
-    except ImportError:
-        return []
-    from msgbench.run.results import cell_dir
-    from msgbench.tasks.registry import get_task
-
     figs = []
     for task in r.tasks:
         traces: dict[str, list[Path]] = {}

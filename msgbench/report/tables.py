@@ -13,10 +13,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
-from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
+from msgbench.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.frames import EE_FRAME
+from msgbench.provenance import short
+from msgbench.results import DONE, FAILED, cell_dir, collect_table
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
+from msgbench.tasks.registry import get_task
 
 ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "ode_steps", "eta",
                     "normalise_weights", "particles")
@@ -24,9 +27,6 @@ ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "o
 
 def multi_object(task: str) -> bool:
     """The paper's split: a multi-object task has a skill that involves two objects."""
-    from msgbench.tasks.registry import get_task
-    from msgbench.tasks.spec import EE_FRAME
-
     return any(len([f for f in s.frames if f != EE_FRAME]) >= 2 for s in get_task(task).skills)
 
 
@@ -246,8 +246,6 @@ def problem_cells(r: Results) -> pd.DataFrame:
 
 def _commits(df: pd.DataFrame) -> dict[str, int]:
     """Done cells per code state (``abc1234``, ``abc1234+dirty``, ``unknown``), most first."""
-    from msgbench.provenance import short
-
     done = df[df["status"] == DONE]
     counts: dict[str, int] = {}
     for commit, dirty in zip(done["commit"], done["dirty"]):

@@ -14,7 +14,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from msgbench.atomic import atomic_folder
+from msgbench.atomic import atomic_folder, write_file
 from msgbench.checksum import SUMS_NAME, ChecksumError, verify_blob, verify_files, verify_folder
 
 Files = dict[str, bytes]  # relative path -> contents
@@ -33,21 +33,6 @@ def write_folder(files: Files, dest: Path) -> Path:
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_bytes(blob)
     return Path(dest)
-
-
-def write_file(blob: bytes, dest: Path) -> Path:
-    """Write one file atomically: a temporary name beside it, then a rename."""
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.tmp-", dir=dest.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, dest)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return dest
 
 
 def node_cache() -> Path:

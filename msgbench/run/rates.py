@@ -18,18 +18,19 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from msgbench.atomic import write_file
+from msgbench.cache import cache_root
+from msgbench.run.stages import batch_size
+from msgbench.tasks.rollout import RolloutConfig
 
 RATES_FILE = "rates.json"
 KEEP = 0.5  # weight of a new measurement against the stored rate (an exponential mean)
 
 
 def rates_path(cache: Path | None = None) -> Path:
-    from msgbench.data.demos import cache_root
-
     return Path(cache or cache_root()) / RATES_FILE
 
 
@@ -44,12 +45,7 @@ def load_rates(cache: Path | None = None) -> dict[str, Any]:
 
 
 def _save(rates: dict[str, Any], cache: Path | None) -> None:
-    path = rates_path(cache)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".rates-")
-    with os.fdopen(fd, "w") as f:
-        json.dump(rates, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+    write_file(json.dumps(rates, indent=1, sort_keys=True).encode(), rates_path(cache))
 
 
 def _mix(table: dict, key: str, value: float) -> None:
@@ -119,9 +115,6 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
     per worker. The wall time is the sum of the stages' work over the workers: a lower
     bound where a stage has fewer jobs than workers.
     """
-    from msgbench.run.stages import batch_size
-    from msgbench.tasks.rollout import RolloutConfig
-
     missing: set[str] = set()
     demo = 0.0
     for job in demo_jobs:

@@ -17,28 +17,24 @@ import dataclasses
 import functools
 import json
 import os
+import re
 import shutil
 import time
 import uuid
 from pathlib import Path
 from typing import Any
 
+from msgbench.atomic import write_file
 from msgbench.checksum import ChecksumError, spent, verify_files
-from msgbench.run import rates
-from msgbench.run.artefacts import pack_folder, write_file, write_folder
-from msgbench.run.results import (
-    CORRUPT,
-    DONE,
-    RETRY_EVENT,
-    EventLog,
-    cell_dir,
-    cell_status,
-    collect_table,
-    verify_cell,
-    write_cell,
-    write_failure,
-)
-from msgbench.provenance import provenance
+from msgbench.data.demos import load_demo_set
+from msgbench.policy.checkpoint_header import CheckpointError, verify_checkpoint
+from msgbench.provenance import git_state, machine, packages, provenance
+from msgbench.results import CORRUPT, DONE, RETRY_EVENT, cell_dir, cell_status, collect_table, verify_cell
+from msgbench.run import rates, stages
+from msgbench.run.artefacts import pack_folder, write_folder
+from msgbench.run.progress import PlainProgress
+from msgbench.run.results import EventLog, write_cell, write_failure
+from msgbench.run.stages import evaluate_cell, n_samples
 from msgbench.suite.plan import Cell, Plan, StreamJob
 
 
@@ -65,8 +61,6 @@ def _init_ray(workers: int, address: str | None) -> None:
 
 def _error_text(e: BaseException) -> str:
     """The remote traceback as plain text (Ray colours it for terminals)."""
-    import re
-
     return re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip() or repr(e)
 
 
@@ -82,8 +76,6 @@ class _Driver:
     def __init__(self, plan: Plan, suite_dir: Path, cache: Path | None, threads: int, retries: int,
                  log: EventLog, progress, streams: list[StreamJob], provenance: dict[str, Any] | None = None):
         import ray
-
-        from msgbench.run import stages
 
         self.ray, self.plan, self.suite_dir, self.cache = ray, plan, suite_dir, cache
         self.threads, self.log, self.progress = threads, log, progress
@@ -136,22 +128,16 @@ class _Driver:
         self.start_streams(self.streams_of.get(key, []))
 
     def _demos(self, key: str):
-        from msgbench.data.demos import load_demo_set
-
         if key not in self.local_demos:
             self.local_demos[key] = load_demo_set(self.plan.demo_jobs[key].path(self.cache))
         return self.local_demos[key]
 
     # streams ---------------------------------------------------------------------------
     def stream_path(self, job: StreamJob) -> Path:
-        from msgbench.run.stages import n_samples
-
         m = n_samples(job, self._demos(job.demos.key)) if job.epochs else None
         return job.path(m, self.cache)
 
     def start_streams(self, jobs: list[StreamJob]) -> None:
-        from msgbench.policy.checkpoint import CheckpointError, verify_checkpoint
-
         for job in jobs:  # each job once: called when its demo set becomes ready
             path = self.stream_path(job)
             if path.is_file():
@@ -190,8 +176,6 @@ class _Driver:
     # results --------------------------------------------------------------------------------
     def finish(self, ref) -> tuple[str, Any, Any] | None:
         """Write a finished task's artefact. None: the task failed and was started again."""
-        from msgbench.policy.checkpoint import verify_checkpoint
-
         kind, ident, t0, attempt, call = self.pending.pop(ref)
         try:
             out, checksum_seconds, worker_seconds = self.ray.get(ref)
@@ -241,8 +225,6 @@ def _measured(fn):
 
     @functools.wraps(fn)
     def call(*args):
-        from msgbench.checksum import spent
-
         before, t0 = spent(), time.perf_counter()
         out = fn(*args)
         return out, spent() - before, time.perf_counter() - t0
@@ -252,9 +234,6 @@ def _measured(fn):
 
 def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
     """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
-    from msgbench.provenance import git_state, machine, packages
-    from msgbench.run.stages import evaluate_cell
-
     it = iter(stream_blobs)
     grouped = [[next(it) for _ in skill] for skill in cell.streams]
     out = evaluate_cell(cell, demo_files, grouped, threads)
@@ -337,8 +316,6 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     demo_keys = {c.demos.key for c in todo}
     totals = dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells))
     if progress and not console.is_terminal:  # a log or a pipe: plain lines, no live display
-        from msgbench.run.progress import PlainProgress
-
         bar = PlainProgress(lambda line: console.print(line, markup=False, highlight=False, soft_wrap=True),
                             totals, skipped)
     else:

@@ -7,14 +7,25 @@ same in a Ray worker on another machine as in this process. Nothing here knows R
 from __future__ import annotations
 
 import dataclasses
-import io
+import tempfile
 import time
 import traceback
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from msgbench.compose.policy import MSGPolicy
+from msgbench.data.dataset import stream_samples
+from msgbench.data.demos import load_demo_set
+from msgbench.data.skills import skill_timeouts
+from msgbench.perception.camera import CameraConfig
+from msgbench.perception.metrics import frame_error
+from msgbench.perception.source import KeypointFrameSource
+from msgbench.policy.checkpoint import load_stream
+from msgbench.policy.single import SingleStreamPolicy
+from msgbench.policy.store import get_stream
 from msgbench.run.artefacts import (
     Files,
     local_file,
@@ -23,6 +34,12 @@ from msgbench.run.artefacts import (
     pack_folder,
 )
 from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
+from msgbench.tasks.batch import as_batch
+from msgbench.tasks.env import make_envs
+from msgbench.tasks.recording import get_demos
+from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
+from msgbench.tasks.scene_meshes import camera_env_kwargs
+from msgbench.viz.record import record_episode
 
 
 # Streams evaluate in float64. In float32 a network's output for one row changes by about
@@ -40,14 +57,10 @@ def _threads(n: int) -> None:
 def local_demos(job: DemoJob, files: Files):
     """The demo set, unpacked once per node under its content key (a copy that does not
     verify, or differs from the one sent, is replaced)."""
-    from msgbench.data.demos import load_demo_set
-
     return load_demo_set(local_folder(files, job.path(node_cache())))
 
 
 def n_samples(job: StreamJob, demos) -> int:
-    from msgbench.data.dataset import stream_samples
-
     s = stream_samples(demos.demos, job.choice.skill, job.choice.frame, job.cfg.horizon, job.cfg.frame_rule,
                        job.choice.context)
     return int(s.obs.shape[0])
@@ -55,10 +68,6 @@ def n_samples(job: StreamJob, demos) -> int:
 
 def record_demos(job: DemoJob, threads: int = 1) -> Files:
     """Record the demo set (ManiSkill physics) and return its folder's files."""
-    import tempfile
-
-    from msgbench.data.demos import get_demos
-
     _threads(threads)
     with tempfile.TemporaryDirectory(prefix="msgbench-demos-") as root:
         ds = get_demos(task_spec(job.task), job.n, job.seed, root=Path(root))
@@ -67,10 +76,6 @@ def record_demos(job: DemoJob, threads: int = 1) -> Files:
 
 def train_stream(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
     """Train one stream; returns the checkpoint's bytes and what the record needs."""
-    import tempfile
-
-    from msgbench.policy.store import get_stream
-
     _threads(threads)
     demos = local_demos(job.demos, demo_files)
     m = n_samples(job, demos)
@@ -85,9 +90,6 @@ def train_stream(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[b
 
 def build_policy(cell: Cell, streams, demos):
     """The cell's policy over loaded streams (per skill, frame order)."""
-    from msgbench.compose.policy import MSGPolicy
-    from msgbench.policy.single import SingleStreamPolicy
-
     m = cell.method
     if not m.is_msg:
         return SingleStreamPolicy([s[0] for s in streams], steps=m.ode_steps, seed=cell.seed)
@@ -100,15 +102,8 @@ def build_policy(cell: Cell, streams, demos):
                      eta=m.eta, sample_matching=m.sample_matching, **extra)
 
 
-def _trace(episode, spec, cell: Cell, index: int) -> Files | None:
-    """The episode's trace files (Rerun recording and its sidecar); None if the viewer
-    package is absent."""
-    import tempfile
-
-    try:
-        from msgbench.viz.record import record_episode
-    except ImportError:
-        return None
+def _trace(episode, spec, cell: Cell, index: int) -> Files:
+    """The episode's trace files (Rerun recording and its sidecar)."""
     labels = [[s.choice.frame for s in skill] for skill in cell.streams]
     name = f"episode_{index:03d}_seed{episode.seed}.rrd"
     with tempfile.TemporaryDirectory(prefix="msgbench-trace-") as root:
@@ -121,11 +116,6 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files | None:
 def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
                   threads: int = 1) -> dict[str, Any]:
     """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files."""
-    from msgbench.data.skills import skill_timeouts
-    from msgbench.policy.checkpoint import load_stream
-    from msgbench.tasks.env import make_envs
-    from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
-
     _threads(threads)
     t0 = time.perf_counter()
     spec = task_spec(cell.task)
@@ -158,8 +148,6 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
                     envs.close()
                 kwargs = dict(env_kwargs)
                 if render:  # a render backend for the traced episodes' camera images
-                    from msgbench.tasks.scene_meshes import camera_env_kwargs
-
                     kwargs.update(camera_env_kwargs())
                 envs = make_envs(spec, len(batch), render=render, variation=variation or None, **kwargs)
                 rendered = render
@@ -224,10 +212,6 @@ class MeasuredSource:
         self.spec, self.errors = spec, {}
 
     def read(self, env, names, rows=None):
-        from msgbench.perception.metrics import frame_error
-
-        from msgbench.tasks.batch import as_batch
-
         env = as_batch(env)
         out = self.inner.read(env, names, rows)
         record = self.inner.diagnostics[-1] if self.inner.diagnostics else {"frames": {}}
@@ -247,8 +231,6 @@ class MeasuredSource:
     def episode_errors(self, row: int = 0) -> dict[str, float]:
         """Mean errors of episode ``row`` over every read (what the policy got, fallbacks
         included) and over the accepted reads alone, and the share of reads accepted."""
-        import numpy as np
-
         e = np.array(self.errors.get(row, []), dtype=float).reshape(-1, 3)
         ok = e[:, 2] > 0
         mean = lambda x: float(x.mean()) if len(x) else float("nan")  # noqa: E731
@@ -260,9 +242,6 @@ def keypoint_source(cell: Cell, spec, demos):
     """The cell's keypoint frame source (references from the first demo, rendered in the
     suite's reference scene), the env kwargs of its camera, and the evaluation scene (the
     cell's variation, as the suite gives it: the same scene as the ground-truth methods)."""
-    from msgbench.perception.camera import CameraConfig
-    from msgbench.perception.source import KeypointFrameSource
-
     p = cell.perception
     camera = CameraConfig()
     backbone = {"weights": p["dino_weights"]} if cell.method.frames == "dino" and p.get("dino_weights") else None
@@ -271,10 +250,3 @@ def keypoint_source(cell: Cell, spec, demos):
                                           backbone_options=backbone)
     return MeasuredSource(inner, p["symmetry"]), camera.env_kwargs(), dict(cell.variation_options)
 
-
-def episodes_parquet(rows: list[dict[str, Any]]) -> bytes:
-    import pandas as pd
-
-    buf = io.BytesIO()
-    pd.DataFrame(rows).to_parquet(buf, index=False)
-    return buf.getvalue()

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 from typing import Any
 
 from msgbench.checksum import ChecksumError, verify_folder
-from msgbench.run.results import CORRUPT, DONE, FAILED, MISSING, cell_status, retry_counts
+from msgbench.data.demos import load_demo_set
+from msgbench.policy.checkpoint_header import CheckpointError, verify_checkpoint
+from msgbench.run import rates
+from msgbench.run.stages import n_samples
+from msgbench.results import CORRUPT, DONE, FAILED, MISSING, cell_dir, cell_status, retry_counts
 from msgbench.suite.plan import DemoJob, Plan, StreamJob, make_plan
 from msgbench.suite.schema import Suite
 
@@ -24,8 +30,6 @@ def demos_cached(job: DemoJob, cache: Path | None = None) -> bool:
 
 
 def _checkpoint_sound(path: Path) -> bool:
-    from msgbench.policy.checkpoint import CheckpointError, verify_checkpoint
-
     try:
         verify_checkpoint(path.read_bytes(), path)
     except (CheckpointError, OSError):
@@ -40,9 +44,6 @@ def stream_cached(job: StreamJob, cache: Path | None = None) -> bool:
         return _checkpoint_sound(job.path(None, cache))
     if not demos_cached(job.demos, cache):
         return False
-    from msgbench.data.demos import load_demo_set
-    from msgbench.run.stages import n_samples
-
     return _checkpoint_sound(job.path(n_samples(job, load_demo_set(job.demos.path(cache))), cache))
 
 
@@ -51,10 +52,6 @@ def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers:
     and streams not in the cache (or damaged there), their episodes, and the estimated
     wall time of it all from the measured rates (``run.rates``) on ``workers`` workers
     (default: one per core)."""
-    import os
-
-    from msgbench.run import rates
-
     plan = make_plan(suite)
     todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
     streams = {j.id: j for c in todo for s in c.streams for j in s}
@@ -69,11 +66,7 @@ def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers:
 
 def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:
     """A table of methods x tasks: success where done, 'failed' / '-' otherwise."""
-    import json
-
     from rich.table import Table
-
-    from msgbench.run.results import cell_dir
 
     counts = {DONE: 0, FAILED: 0, MISSING: 0, CORRUPT: 0}
     tasks = list(dict.fromkeys(c.task.name for c in plan.cells))

@@ -8,15 +8,14 @@ each stream once), and its key is the stream cache's own key.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from msgbench import versions
-from msgbench.data.demos import cache_root, demo_key
+from msgbench.cache import cache_root, content_key
+from msgbench.data.demos import demo_key
 from msgbench.policy.baselines import StreamChoice, baseline_streams, msg_streams
 from msgbench.policy.network import NetConfig
 from msgbench.policy.priors import PriorConfig
@@ -24,17 +23,12 @@ from msgbench.policy.store import stream_path
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.suite.schema import Method, Suite, TaskEntry
+from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.spec import TaskSpec
 
 
-def content_key(payload: Any) -> str:
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def task_spec(entry: TaskEntry) -> TaskSpec:
-    from msgbench.tasks.registry import get_task
-
     spec = get_task(entry.name)
     if entry.env_kwargs:
         spec = dataclasses.replace(spec, env_kwargs={**spec.env_kwargs, **entry.env_kwargs})

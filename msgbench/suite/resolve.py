@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
+
+from pydantic import ValidationError
 
 from msgbench.suite.loader import SuiteError, load_suite
 from msgbench.suite.schema import Suite
@@ -38,10 +41,6 @@ def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, A
 def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
     """The suite a run wrote to ``suite.json`` (its ``provenance`` record set aside). The
     machine checks (``physx_cuda`` needs CUDA) are skipped: the run may have been elsewhere."""
-    import json
-
-    from pydantic import ValidationError
-
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
         data.pop("provenance", None)
@@ -53,8 +52,6 @@ def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
 
 def snapshot_provenance(path: Path) -> dict[str, Any]:
     """The ``provenance`` record of a run's ``suite.json`` ({} if it has none)."""
-    import json
-
     try:
         return json.loads(Path(path).read_text(encoding="utf-8")).get("provenance") or {}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):

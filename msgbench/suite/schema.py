@@ -10,16 +10,20 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
+import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from msgbench.compose.composers import COMPOSERS
 from msgbench.compose.weights import WEIGHTINGS
 from msgbench.policy.baselines import BASELINES
 from msgbench.policy.priors import PRIORS
+from msgbench.tasks.registry import UnknownTaskError, get_task
+from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
+from msgbench.tasks.variation import Variation
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 DEFAULT_PARTICLES = 16  # K for particle weightings when a method does not say
-DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (data.demos.record_demos)
+DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (tasks.recording.record_demos)
 
 Composer = Literal[COMPOSERS]  # type: ignore[valid-type]
 WeightingName = Literal[WEIGHTINGS]  # type: ignore[valid-type]
@@ -138,8 +142,6 @@ class TaskEntry(Strict):
     @field_validator("name")
     @classmethod
     def _known(cls, v: str) -> str:
-        from msgbench.tasks.registry import UnknownTaskError, get_task
-
         try:
             return get_task(v).name
         except UnknownTaskError as e:
@@ -156,8 +158,6 @@ class TaskEntry(Strict):
                 if value != need:
                     raise FieldError((key,), f"must be {need!r} (or left out): {why} (got {value!r})")
             if key == "sim_backend" and _is_cuda_backend(value) and _check_machine(info):
-                import torch
-
                 if not torch.cuda.is_available():
                     raise FieldError((key,), f"{value!r} runs the simulation on a CUDA GPU, and torch sees no "
                                              "CUDA device here; use physx_cpu (the default) or run on a GPU machine")
@@ -236,8 +236,6 @@ class Suite(Strict):
     @field_validator("variations")
     @classmethod
     def _variations(cls, v: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-        from msgbench.tasks.variation import Variation
-
         if not v:
             raise ValueError("needs at least one variation (default: {default: {}})")
         for name, options in v.items():
@@ -301,8 +299,6 @@ class Suite(Strict):
     def _demo_seeds_apart(self) -> Suite:
         """Demos are recorded from reset seeds demo_seed, demo_seed + 1, ... (failed seeds
         skipped, up to ``DEMO_TRIES`` x n of them): none may be an evaluation seed."""
-        from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
-
         start = EVAL_SEED_START if self.eval.split == "test" else VAL_SEED_START
         lo, hi = self.demo_seed, self.demo_seed + DEMO_TRIES * max(self.demos)  # demo seeds: [lo, hi)
         elo, ehi = start, start + self.eval.episodes

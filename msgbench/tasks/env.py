@@ -6,8 +6,11 @@ from typing import Any
 
 import torch
 
+from msgbench.tasks.batch import CpuEnvs, GpuEnvs, scene_builds
 from msgbench.tasks.motion import DTYPE, world_pose
-from msgbench.tasks.spec import EE_FRAME, FrameReader, TaskSpec
+from msgbench.tasks.scene_variants import SceneOptions, scene_env_id
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import FrameReader, TaskSpec
 from msgbench.tasks.variation import SpawnScale, Variation, scaled_env_id
 
 CPU_DEFAULTS = dict(
@@ -48,8 +51,6 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
             raise ValueError(f"task {spec.name} has no procedural object size; object_scale must be 1")
         env_id = scaled_env_id(spec.env_id, tuple(spec.size_attrs), var.object_scale)
     if var.changes_scene:
-        from msgbench.perception.scene import SceneOptions, scene_env_id
-
         env_id = scene_env_id(env_id, SceneOptions(tuple(spec.objects), var.textured, var.instance,
                                                    var.clutter, var.environment))
     env = gym.make(env_id, **kwargs)
@@ -70,8 +71,6 @@ def make_envs(spec: TaskSpec, n: int, *, render: bool = False, variation: dict |
     Raises:
         RuntimeError: ``physx_cuda`` was asked for and torch sees no CUDA device.
     """
-    from msgbench.tasks.batch import CpuEnvs, GpuEnvs, scene_builds
-
     if n < 1:
         raise ValueError(f"make_envs needs n >= 1 envs, got {n}")
     if "reward_mode" not in spec.env_kwargs:  # evaluation reads info["success"], never a reward (5 % of a step)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+import msgbench.geometry as g
 from msgbench.tasks.motion import DTYPE, Motion
 
 FINGER_LENGTH = 0.025  # metres, Panda
@@ -55,8 +56,6 @@ def grasp_pose(
 def carry_target(m: Motion, obj: str, obj_target: torch.Tensor) -> torch.Tensor:
     """The TCP target that moves the grasped object ``obj`` from where it is now to
     ``obj_target`` (1, 7) world: the world correction applied to the commanded TCP."""
-    import msgbench.geometry as g
-
     delta = g.compose(obj_target, g.inverse(m.pose(obj)))
     return g.compose(delta, m.target)
 

@@ -1,10 +1,12 @@
-"""The task registry. Task modules in ``msgbench.tasks.library`` register themselves on import."""
+"""The task registry: every module of ``msgbench.tasks.library`` defines one ``SPEC``, registered
+here when the registry is first asked (the library never imports the registry)."""
 
 from __future__ import annotations
 
 import importlib
 import pkgutil
 
+import msgbench.tasks.library as library
 from msgbench.tasks.spec import TaskSpec
 
 _TASKS: dict[str, TaskSpec] = {}
@@ -28,10 +30,12 @@ def _load_library() -> None:
     global _LOADED
     if _LOADED:
         return
-    import msgbench.tasks.library as library
-
     for info in pkgutil.iter_modules(library.__path__):
-        importlib.import_module(f"{library.__name__}.{info.name}")
+        module = importlib.import_module(f"{library.__name__}.{info.name}")
+        spec = getattr(module, "SPEC", None)
+        if not isinstance(spec, TaskSpec):
+            raise TypeError(f"{module.__name__} must define SPEC, its TaskSpec (got {spec!r})")
+        register(spec)
     _LOADED = True
 
 

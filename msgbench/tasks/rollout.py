@@ -14,15 +14,16 @@ from typing import Any, Protocol
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME, FRAME_RULES
 from msgbench.policy.api import Chunk, Policy
+from msgbench.tasks import scene_meshes as sm
 from msgbench.tasks.batch import CpuEnvs, as_batch
 from msgbench.tasks.env import root_pose, tcp_pose
 from msgbench.tasks.motion import DTYPE, GRIPPER_OPEN
-from msgbench.tasks.spec import EE_FRAME, TaskSpec
+from msgbench.tasks.spec import TaskSpec
 
 EVAL_SEED_START = 10_000  # evaluation episodes
 VAL_SEED_START = 5_000  # validation episodes for tuning; demos use seeds from 0
-FRAME_RULES = ("skill_start", "every_chunk")
 
 
 class FrameSource(Protocol):
@@ -161,8 +162,6 @@ class _Record:
         self.cam = recorded and config.record_camera and env is not None
         self.meshes = self.poses = self.images = None
         if self.scene or self.cam:
-            from msgbench.tasks import scene_meshes as sm
-
             self.sm = sm
         if self.scene:
             self.meshes = self.sm.scene_meshes(env)

@@ -1,7 +1,7 @@
 """Task specs: everything msgbench knows about one ManiSkill task, in one object.
 
-Adding a task is one new module in ``msgbench/tasks/library/`` that calls
-:func:`msgbench.tasks.registry.register` with a :class:`TaskSpec`.
+Adding a task is one new module in ``msgbench/tasks/library/`` that defines ``SPEC``, its
+:class:`TaskSpec` (:mod:`msgbench.tasks.registry` registers it).
 """
 
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
+
+from msgbench.frames import EE_FRAME
 
 if TYPE_CHECKING:
     import torch
@@ -19,8 +21,6 @@ if TYPE_CHECKING:
 FrameReader = Callable[[Any], "torch.Tensor"]
 #: Drives a reset env to success through a Motion, labelling skills as it goes.
 Expert = Callable[["Motion"], None]
-
-EE_FRAME = "EE"  # the EE pose at the skill's start; read by the rollout, not by a FrameReader
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,7 +10,7 @@
   support it.
 - ``textured``, ``instance``, ``clutter``, ``environment``: scene variants for perception
   and transfer studies (object textures, held-out object instances, distractors, table /
-  background / lighting); see :mod:`msgbench.perception.scene`. All off by default.
+  background / lighting); see :mod:`msgbench.tasks.scene_variants`. All off by default.
 """
 
 from __future__ import annotations

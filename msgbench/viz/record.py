@@ -31,13 +31,13 @@ Entities (``<skill>/<label>`` names a stream, e.g. ``grasp/EE``):
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from msgbench.atomic import atomic_file
 from msgbench.viz.style import COMPOSED_COLOR, TRAJECTORY_COLOR, stream_color
 from msgbench.viz.trace import GROUPS, EpisodeTrace, trace_path
 
@@ -74,20 +74,18 @@ def write_rrd(trace: EpisodeTrace, path: Path) -> Path:
     import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.rrd")
-    rec = rr.RecordingStream(APP_ID, recording_id=f"{trace.meta['task']}-{trace.meta['seed']}-{path.stem}")
-    rec.set_log_time_enabled(False)  # byte-stable files: no wall-clock timeline
-    rec.save(tmp, default_blueprint=blueprint(camera=trace.camera is not None))
-    try:
-        _log_static(rec, trace)
-        _log_scene(rec, trace)
-        _log_steps(rec, trace)
-        _log_calls(rec, trace)
-        rec.flush()
-    finally:
-        rec.disconnect()
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        rec = rr.RecordingStream(APP_ID, recording_id=f"{trace.meta['task']}-{trace.meta['seed']}-{path.stem}")
+        rec.set_log_time_enabled(False)  # byte-stable files: no wall-clock timeline
+        rec.save(tmp, default_blueprint=blueprint(camera=trace.camera is not None))
+        try:
+            _log_static(rec, trace)
+            _log_scene(rec, trace)
+            _log_steps(rec, trace)
+            _log_calls(rec, trace)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return path
 
 

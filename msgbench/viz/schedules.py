@@ -29,7 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
+from safetensors import safe_open
 
+from msgbench.compose.weights import SCHEDULES, schedule
+from msgbench.policy.checkpoint_header import read_metadata
 from msgbench.viz.trace import GROUPS, EpisodeTrace
 
 PLOTTED_GROUPS = ("position", "rotation")
@@ -102,10 +106,6 @@ def demo_targets_from_checkpoints(paths: Sequence[Path], skill_names: Sequence[s
     Returns:
         skill label -> list of (n_bins, 6) tables, for ``plot_weight_schedules(demo_targets=...)``.
     """
-    from safetensors import safe_open
-
-    from msgbench.policy.checkpoint import read_metadata
-
     by_skill: dict[int, list[np.ndarray]] = {}
     for path in paths:
         k = int(read_metadata(path)["skill"])
@@ -160,9 +160,6 @@ def plot_weight_schedules(out_png: Path, *, traces: Mapping[str, Sequence[Path]]
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import torch
-
-    from msgbench.compose.weights import SCHEDULES, schedule
 
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)

@@ -38,12 +38,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from msgbench.atomic import atomic_file
 
 TRACE_VERSION = 1
 CAMERA_JPEG_QUALITY = 85
@@ -136,9 +137,8 @@ class EpisodeTrace:
             frames = self.camera_jpeg()
             arrays["camera_jpeg"] = np.frombuffer(b"".join(frames), dtype=np.uint8)
             arrays["camera_offsets"] = np.cumsum([0, *map(len, frames)]).astype(np.int64)
-        tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
-        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
+        with atomic_file(path) as tmp:
+            np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
         return path
 
     @classmethod

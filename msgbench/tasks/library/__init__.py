@@ -1,1 +1,1 @@
-"""One module per task; each registers its TaskSpec on import."""
+"""One module per task, each defining its TaskSpec as ``SPEC`` (``tasks.registry`` loads them)."""

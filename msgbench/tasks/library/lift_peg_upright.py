@@ -10,8 +10,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import GRIPPER_OPEN, Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF_LENGTH = 0.12  # the env's peg_half_length: an upright peg's centre height
 # Hand tilt from top-down at the grasp, pointing away from the robot. After the 90-degree
@@ -45,17 +45,15 @@ def expert(m: Motion) -> None:
     m.set_gripper(GRIPPER_OPEN, steps=8)
 
 
-SPEC = register(
-    TaskSpec(
-        name="LiftPegUpright",
-        env_id="LiftPegUpright-v1",
-        max_episode_steps=130,
-        objects=("peg",),
-        frames={"peg": actor("peg")},
-        skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("upright", (EE_FRAME, "peg"))),
-        expert=expert,
-        spawn_groups=(("peg",),),
-        spawn_center=(0.0, 0.0),
-        description="grasp a lying peg and stand it upright on the table",
-    )
+SPEC = TaskSpec(
+    name="LiftPegUpright",
+    env_id="LiftPegUpright-v1",
+    max_episode_steps=130,
+    objects=("peg",),
+    frames={"peg": actor("peg")},
+    skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("upright", (EE_FRAME, "peg"))),
+    expert=expert,
+    spawn_groups=(("peg",),),
+    spawn_center=(0.0, 0.0),
+    description="grasp a lying peg and stand it upright on the table",
 )

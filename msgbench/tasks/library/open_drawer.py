@@ -9,8 +9,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import sapien_to_tensor
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 PULL_FRACTION = 0.8  # of the joint's travel; success needs the env's open_fraction (0.6)
 DOWN = torch.tensor([0.0, 0.0, -1.0], dtype=DTYPE)
@@ -54,17 +54,15 @@ def expert(m: Motion) -> None:
     m.move_to(offset_along(m.target, axis, left), lin_speed=0.006, settle=6)
 
 
-SPEC = register(
-    TaskSpec(
-        name="OpenDrawer",
-        env_id="OpenDrawer-v1",
-        max_episode_steps=130,
-        objects=("handle_link", "cabinet"),
-        frames={"handle": actor("handle_link")},
-        skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("open", (EE_FRAME, "handle"))),
-        expert=expert,
-        spawn_groups=(("cabinet",),),
-        spawn_center=(0.3, 0.0),
-        description="grasp a cabinet drawer's handle bar and pull the drawer open (built in code)",
-    )
+SPEC = TaskSpec(
+    name="OpenDrawer",
+    env_id="OpenDrawer-v1",
+    max_episode_steps=130,
+    objects=("handle_link", "cabinet"),
+    frames={"handle": actor("handle_link")},
+    skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("open", (EE_FRAME, "handle"))),
+    expert=expert,
+    spawn_groups=(("cabinet",),),
+    spawn_center=(0.3, 0.0),
+    description="grasp a cabinet drawer's handle bar and pull the drawer open (built in code)",
 )

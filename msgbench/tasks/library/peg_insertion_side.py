@@ -13,8 +13,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import carry_target, grasp_pose, raised
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 X_AXIS = torch.tensor([[1.0, 0.0, 0.0]], dtype=DTYPE)
 
@@ -55,17 +55,15 @@ def _along_x(x: float) -> torch.Tensor:
     return out
 
 
-SPEC = register(
-    TaskSpec(
-        name="PegInsertionSide",
-        env_id="PegInsertionSide-v1",
-        max_episode_steps=240,
-        objects=("peg", "box"),
-        frames={"peg": actor("peg"), "box": actor("box"), "hole": hole_pose},
-        skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("insert", ("peg", "hole"))),
-        expert=expert,
-        spawn_groups=(("peg", "box"),),
-        spawn_center=(0.0, -0.16),
-        description="grasp a peg and insert it sideways into the hole of a box",
-    )
+SPEC = TaskSpec(
+    name="PegInsertionSide",
+    env_id="PegInsertionSide-v1",
+    max_episode_steps=240,
+    objects=("peg", "box"),
+    frames={"peg": actor("peg"), "box": actor("box"), "hole": hole_pose},
+    skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("insert", ("peg", "hole"))),
+    expert=expert,
+    spawn_groups=(("peg", "box"),),
+    spawn_center=(0.0, -0.16),
+    description="grasp a peg and insert it sideways into the hole of a box",
 )

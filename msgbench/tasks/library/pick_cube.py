@@ -6,8 +6,8 @@ from __future__ import annotations
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 
 def expert(m: Motion) -> None:
@@ -21,18 +21,16 @@ def expert(m: Motion) -> None:
     m.move_to(target, lin_speed=0.01, settle=10)
 
 
-SPEC = register(
-    TaskSpec(
-        name="PickCube",
-        env_id="PickCube-v1",
-        max_episode_steps=100,
-        objects=("cube", "goal_site"),
-        frames={"cube": actor("cube"), "goal": actor("goal_site")},
-        skills=(Skill("grasp", (EE_FRAME, "cube")), Skill("carry", ("cube", "goal"))),
-        expert=expert,
-        spawn_groups=(("cube",), ("goal_site",)),
-        spawn_center=(0.0, 0.0),
-        size_attrs=("cube_half_size",),
-        description="pick the cube and carry it to a goal point in the air",
-    )
+SPEC = TaskSpec(
+    name="PickCube",
+    env_id="PickCube-v1",
+    max_episode_steps=100,
+    objects=("cube", "goal_site"),
+    frames={"cube": actor("cube"), "goal": actor("goal_site")},
+    skills=(Skill("grasp", (EE_FRAME, "cube")), Skill("carry", ("cube", "goal"))),
+    expert=expert,
+    spawn_groups=(("cube",), ("goal_site",)),
+    spawn_center=(0.0, 0.0),
+    size_attrs=("cube_half_size",),
+    description="pick the cube and carry it to a goal point in the air",
 )

@@ -7,8 +7,8 @@ import torch
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import GRIPPER_OPEN, Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 RADIUS = 0.02  # sphere radius; the bin's inner half-width is the same, so it centres itself
 RELEASE_Z = 0.05  # sphere-centre height over the bin origin at release: fingers clear the walls
@@ -28,17 +28,15 @@ def expert(m: Motion) -> None:
     m.set_gripper(GRIPPER_OPEN, steps=15)  # drop, then wait for the sphere to come to rest
 
 
-SPEC = register(
-    TaskSpec(
-        name="PlaceSphere",
-        env_id="PlaceSphere-v1",
-        max_episode_steps=120,
-        objects=("obj", "bin"),
-        frames={"sphere": actor("obj"), "bin": actor("bin")},
-        skills=(Skill("grasp", (EE_FRAME, "sphere")), Skill("place", ("sphere", "bin"))),
-        expert=expert,
-        spawn_groups=(("obj", "bin"),),
-        spawn_center=(-0.075, 0.0),
-        description="pick the sphere and place it in the bin",
-    )
+SPEC = TaskSpec(
+    name="PlaceSphere",
+    env_id="PlaceSphere-v1",
+    max_episode_steps=120,
+    objects=("obj", "bin"),
+    frames={"sphere": actor("obj"), "bin": actor("bin")},
+    skills=(Skill("grasp", (EE_FRAME, "sphere")), Skill("place", ("sphere", "bin"))),
+    expert=expert,
+    spawn_groups=(("obj", "bin"),),
+    spawn_center=(-0.075, 0.0),
+    description="pick the sphere and place it in the bin",
 )

@@ -15,8 +15,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import carry_target, grasp_pose, raised
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 X_AXIS = torch.tensor([[1.0, 0.0, 0.0]], dtype=DTYPE)
 # The hand leans back from the prongs by TILT, so that when plugged in its front edge stays
@@ -58,17 +58,15 @@ def _out(goal: torch.Tensor, distance: float) -> torch.Tensor:
     return g.compose(goal, offset)
 
 
-SPEC = register(
-    TaskSpec(
-        name="PlugCharger",
-        env_id="PlugCharger-v1",
-        max_episode_steps=210,
-        objects=("charger", "receptacle"),
-        frames={"charger": actor("charger"), "receptacle": actor("receptacle")},
-        skills=(Skill("grasp", (EE_FRAME, "charger")), Skill("plug", ("charger", "receptacle"))),
-        expert=expert,
-        spawn_groups=(("charger", "receptacle"),),
-        spawn_center=(-0.06, 0.0),
-        description="grasp a charger and plug it into a wall receptacle",
-    )
+SPEC = TaskSpec(
+    name="PlugCharger",
+    env_id="PlugCharger-v1",
+    max_episode_steps=210,
+    objects=("charger", "receptacle"),
+    frames={"charger": actor("charger"), "receptacle": actor("receptacle")},
+    skills=(Skill("grasp", (EE_FRAME, "charger")), Skill("plug", ("charger", "receptacle"))),
+    expert=expert,
+    spawn_groups=(("charger", "receptacle"),),
+    spawn_center=(-0.06, 0.0),
+    description="grasp a charger and plug it into a wall receptacle",
 )

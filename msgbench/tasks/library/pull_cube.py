@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from msgbench.tasks.env import actor
 from msgbench.tasks.motion import GRIPPER_CLOSED, Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF = 0.02  # cube half size
 BEYOND = 0.05  # TCP start of the pull, past the cube centre along +x
@@ -30,17 +30,15 @@ def expert(m: Motion) -> None:
     m.move_to(end, lin_speed=0.01, settle=2)
 
 
-SPEC = register(
-    TaskSpec(
-        name="PullCube",
-        env_id="PullCube-v1",
-        max_episode_steps=75,
-        objects=("obj", "goal_region"),
-        frames={"cube": actor("obj"), "goal": actor("goal_region")},
-        skills=(Skill("reach", (EE_FRAME, "cube")), Skill("pull", ("cube", "goal"))),
-        expert=expert,
-        spawn_groups=(("obj", "goal_region"),),
-        spawn_center=(0.0, 0.0),
-        description="pull the cube back into the goal region on the table",
-    )
+SPEC = TaskSpec(
+    name="PullCube",
+    env_id="PullCube-v1",
+    max_episode_steps=75,
+    objects=("obj", "goal_region"),
+    frames={"cube": actor("obj"), "goal": actor("goal_region")},
+    skills=(Skill("reach", (EE_FRAME, "cube")), Skill("pull", ("cube", "goal"))),
+    expert=expert,
+    spawn_groups=(("obj", "goal_region"),),
+    spawn_center=(0.0, 0.0),
+    description="pull the cube back into the goal region on the table",
 )

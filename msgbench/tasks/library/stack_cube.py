@@ -7,8 +7,8 @@ import torch
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import GRIPPER_OPEN, Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 SIDE = 0.04  # cube side length
 
@@ -33,18 +33,16 @@ def expert(m: Motion) -> None:
     m.set_gripper(GRIPPER_OPEN, steps=6)
 
 
-SPEC = register(
-    TaskSpec(
-        name="StackCube",
-        env_id="StackCube-v1",
-        max_episode_steps=150,
-        objects=("cubeA", "cubeB"),
-        frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB")},
-        skills=(Skill("grasp", (EE_FRAME, "cubeA")), Skill("stack", ("cubeA", "cubeB"))),
-        expert=expert,
-        spawn_groups=(("cubeA", "cubeB"),),
-        spawn_center=(0.0, 0.0),
-        size_attrs=("cube_half_size",),
-        description="pick cube A and stack it on cube B",
-    )
+SPEC = TaskSpec(
+    name="StackCube",
+    env_id="StackCube-v1",
+    max_episode_steps=150,
+    objects=("cubeA", "cubeB"),
+    frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB")},
+    skills=(Skill("grasp", (EE_FRAME, "cubeA")), Skill("stack", ("cubeA", "cubeB"))),
+    expert=expert,
+    spawn_groups=(("cubeA", "cubeB"),),
+    spawn_center=(0.0, 0.0),
+    size_attrs=("cube_half_size",),
+    description="pick cube A and stack it on cube B",
 )

@@ -14,8 +14,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.library.open_drawer import DOWN, facing_grasp
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, GRIPPER_OPEN, Motion
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF = 0.02  # cube half size (m)
 GAP = 0.004  # between A and B once placed
@@ -120,23 +120,21 @@ def expert(m: Motion) -> None:
     m.hold(4)
 
 
-SPEC = register(
-    TaskSpec(
-        name="StackPyramid",
-        env_id="StackPyramid-v1",
-        max_episode_steps=300,
-        objects=("cubeA", "cubeB", "cubeC"),
-        frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB"), "cubeC": actor("cubeC")},
-        skills=(
-            Skill("graspA", (EE_FRAME, "cubeA")),
-            Skill("placeA", ("cubeA", "cubeB")),
-            Skill("graspC", (EE_FRAME, "cubeC")),
-            Skill("placeC", ("cubeC", "cubeA", "cubeB")),
-        ),
-        expert=expert,
-        spawn_groups=(("cubeA", "cubeB", "cubeC"),),
-        spawn_center=(0.0, 0.0),
-        size_attrs=("cube_half_size",),
-        description="put the red cube beside the green one, then the blue cube on top of both",
-    )
+SPEC = TaskSpec(
+    name="StackPyramid",
+    env_id="StackPyramid-v1",
+    max_episode_steps=300,
+    objects=("cubeA", "cubeB", "cubeC"),
+    frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB"), "cubeC": actor("cubeC")},
+    skills=(
+        Skill("graspA", (EE_FRAME, "cubeA")),
+        Skill("placeA", ("cubeA", "cubeB")),
+        Skill("graspC", (EE_FRAME, "cubeC")),
+        Skill("placeC", ("cubeC", "cubeA", "cubeB")),
+    ),
+    expert=expert,
+    spawn_groups=(("cubeA", "cubeB", "cubeC"),),
+    spawn_center=(0.0, 0.0),
+    size_attrs=("cube_half_size",),
+    description="put the red cube beside the green one, then the blue cube on top of both",
 )

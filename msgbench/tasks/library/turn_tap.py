@@ -11,8 +11,8 @@ import msgbench.geometry as g
 from msgbench.tasks.env import actor
 from msgbench.tasks.library.open_drawer import DOWN, axes, facing_grasp, offset_along
 from msgbench.tasks.motion import GRIPPER_CLOSED, Motion, world_pose
-from msgbench.tasks.registry import register
-from msgbench.tasks.spec import EE_FRAME, Skill, TaskSpec
+from msgbench.frames import EE_FRAME
+from msgbench.tasks.spec import Skill, TaskSpec
 
 TURN = np.pi / 3 + 0.2  # rad; success needs the env's success_angle (pi/3)
 ARC_STEP = math.radians(5)  # one waypoint per 5 degrees of the arc
@@ -45,17 +45,15 @@ def expert(m: Motion) -> None:
     m.hold(6)
 
 
-SPEC = register(
-    TaskSpec(
-        name="TurnTap",
-        env_id="TurnTap-v1",
-        max_episode_steps=120,
-        objects=("handle_link", "tap"),
-        frames={"handle": actor("handle_link")},
-        skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("turn", (EE_FRAME, "handle"))),
-        expert=expert,
-        spawn_groups=(("tap",),),
-        spawn_center=(0.05, 0.12),
-        description="grasp a tap's lever and turn it about its spindle (built in code)",
-    )
+SPEC = TaskSpec(
+    name="TurnTap",
+    env_id="TurnTap-v1",
+    max_episode_steps=120,
+    objects=("handle_link", "tap"),
+    frames={"handle": actor("handle_link")},
+    skills=(Skill("grasp", (EE_FRAME, "handle")), Skill("turn", (EE_FRAME, "handle"))),
+    expert=expert,
+    spawn_groups=(("tap",),),
+    spawn_center=(0.05, 0.12),
+    description="grasp a tap's lever and turn it about its spindle (built in code)",
 )

@@ -1,4 +1,4 @@
-"""Intervals for success rates."""
+"""Intervals for success rates: the run writes them into each cell's metrics, the report into its tables."""
 
 from __future__ import annotations
 

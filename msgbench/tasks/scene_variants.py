@@ -2,7 +2,7 @@
 
 Each option is off by default, so a default env is ManiSkill's own scene:
 
-- ``textured``: the study's objects get :func:`~msgbench.perception.textures.object_texture`
+- ``textured``: the study's objects get :func:`~msgbench.tasks.textures.object_texture`
   textures (one per render shape), so keypoints can find them and tell their faces apart.
 - ``instance`` k >= 1: a held-out object instance. Its colours are shifted by a hue drawn
   from k, its texture pattern is re-drawn for even k, and every single-box object of the
@@ -23,7 +23,7 @@ import dataclasses
 
 import numpy as np
 
-from msgbench.perception.textures import object_texture, seed_of, surface_texture
+from msgbench.tasks.textures import object_texture, seed_of, surface_texture
 
 CLUTTER_CLEARANCE = 0.08  # metres from each task object (xy) to a distractor
 CLUTTER_REGION = ((-0.2, 0.15), (-0.25, 0.25))  # x and y ranges (m) where distractors go
@@ -42,10 +42,6 @@ class SceneOptions:
     instance: int = 0
     clutter: int = 0
     environment: int = 0
-
-    @property
-    def changes_anything(self) -> bool:
-        return bool(self.textured or self.instance or self.clutter or self.environment)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Running a suite: the Ray driver, the stages its workers run, artefacts as bytes, what the run writes, progress and rates."""
