@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up first (idempotent, fast when nothing changed).
-.PHONY: setup run test test-fast
+.PHONY: setup run test test-fast lint
 
 setup:
 	bash scripts/setup.sh
@@ -10,6 +10,10 @@ run: setup
 
 test: setup
 	.venv/bin/python -m pytest -q
+
+# The linter and the import contracts alone (the tests run them too: tests/test_lint.py).
+lint: setup
+	.venv/bin/ruff check . && .venv/bin/lint-imports --no-cache
 
 # Fast local subset: skips simulator/Ray/training tests.
 test-fast: setup

@@ -23,7 +23,6 @@ from pathlib import Path
 import torch
 
 from msgbench.compose.policy import MSGPolicy
-from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
 from msgbench.policy.single import SingleStreamPolicy
@@ -32,6 +31,7 @@ from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.stats import wilson_interval
 from msgbench.tasks.env import make_env
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import (
     EVAL_SEED_START,

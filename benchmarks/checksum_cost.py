@@ -17,8 +17,8 @@ import json
 import time
 from pathlib import Path
 
-from msgbench.checksum import verify_folder
 from msgbench.cache import cache_root
+from msgbench.checksum import verify_folder
 from msgbench.policy.checkpoint_header import verify_checkpoint
 from msgbench.results import read_events
 

@@ -29,7 +29,6 @@ from types import SimpleNamespace
 import torch
 from rollout_overhead import raw_steps
 
-from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams, msg_streams
 from msgbench.policy.store import get_stream
@@ -39,6 +38,7 @@ from msgbench.run import rates
 from msgbench.run.stages import EVAL_DTYPE, build_policy
 from msgbench.suite.schema import Method, ModelOptions
 from msgbench.tasks.env import make_envs
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, LoopTiming, RolloutConfig, run_episodes
 
@@ -104,7 +104,8 @@ def main() -> None:
         envs.close()
         rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
         print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
-        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} {'cell/raw':>8} {'success':>7} {'peak MB':>7}")
+        print(f"  {'method':<13} {'B':>3} {'episodes/s':>10} {'steps/s':>8} {'loop/raw':>8} {'speed-up':>8} "
+              f"{'cell/raw':>8} {'success':>7} {'peak MB':>7}")
         for name in args.methods:
             method = Method(**METHODS[name])
             skills = streams_for(spec, demos, method, train)
@@ -122,8 +123,8 @@ def main() -> None:
                 r["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 rows[f"{name}_b{batch}"] = r
                 print(f"  {name:<13} {batch:>3} {r['episodes_per_s']:>10.2f} {r['steps_per_s']:>8.0f} "
-                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['cell_over_raw']:>8.2f} {r['success']:>7.2f} "
-                      f"{r['peak_rss_mb']:>7.0f}", flush=True)
+                      f"{r['loop_over_raw']:>8.2f} {r['speedup']:>7.2f}x {r['cell_over_raw']:>8.2f} "
+                      f"{r['success']:>7.2f} {r['peak_rss_mb']:>7.0f}", flush=True)
                 if batch > 1:
                     figures.setdefault(f"speedup_{name}_b{batch}", []).append(r["speedup"])
                     figures.setdefault(f"loop_over_raw_{name}_b{batch}", []).append(r["loop_over_raw"])

@@ -119,7 +119,8 @@ def main() -> None:
     samples = toy_samples(64, cfg.horizon)
     streams = [build_stream(samples, cfg, frame=f, skill=0, task="bench").eval() for f in ("EE", "cube")]
     ee = g.make_pose(torch.tensor([[0.0, 0.0, 0.3]], dtype=DT), torch.tensor([[0.0, 1.0, 0.0, 0.0]], dtype=DT))
-    cube = g.make_pose(torch.tensor([[0.1, 0.05, 0.02]], dtype=DT), g.quat_exp(torch.tensor([[0.0, 0.0, 0.7]], dtype=DT)))
+    cube = g.make_pose(torch.tensor([[0.1, 0.05, 0.02]], dtype=DT),
+                       g.quat_exp(torch.tensor([[0.0, 0.0, 0.7]], dtype=DT)))
     frames, grip, skill = {"EE": ee.clone(), "cube": cube}, torch.ones(1, dtype=DT), torch.zeros(1, dtype=torch.long)
 
     def policy_case(policy):

@@ -14,7 +14,6 @@ import time
 
 import torch
 
-from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import BASELINES, baseline_streams
 from msgbench.policy.single import SingleStreamPolicy
@@ -23,6 +22,7 @@ from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.stats import wilson_interval
 from msgbench.tasks.env import make_env
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episode
 

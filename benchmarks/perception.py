@@ -146,8 +146,8 @@ def main() -> None:
     step_ms = statistics.median(p["step_ms"] for p in percept.values())
     cycles = {c: ms + args.exec_horizon * step_ms for c, ms in chunks.items()}
     if args.json:
-        print(json.dumps({"task": args.task, "perception": percept, "notes": notes, "chunk_ms": chunks, "cycle_ms": cycles,
-                              "step_ms": step_ms}, default=float))
+        print(json.dumps({"task": args.task, "perception": percept, "notes": notes, "chunk_ms": chunks,
+                          "cycle_ms": cycles, "step_ms": step_ms}, default=float))
         return
     n_frames = next(iter(percept.values()))["frames"]
     print(f"{args.task}: {n_frames} perceived frame(s), {args.reads} reads on fresh resets, 1 torch/cv2 thread\n")
@@ -156,7 +156,8 @@ def main() -> None:
     for name, p in percept.items():
         dino_random = "RANDOM" in notes[name]
         acc = "n/a" if dino_random else f"{p['accepted']:.2f}"
-        errs = ("n/a", "n/a", "n/a") if dino_random else (f"{p['pos_cm']:.2f}", f"{p['rot_deg']:.1f}", f"{p['within']:.2f}")
+        errs = (("n/a", "n/a", "n/a") if dino_random
+                else (f"{p['pos_cm']:.2f}", f"{p['rot_deg']:.1f}", f"{p['within']:.2f}"))
         print(f"{name:<10} {p['render_ms']:>7.1f} {p['describe_ms']:>9.1f} {p['fit_ms']:>7.1f} {p['total_ms']:>8.1f} "
               f"{acc:>9} {errs[0]:>7} {errs[1]:>8} {errs[2]:>5}  {notes[name]}")
     print(f"\nenv step (state only) {step_ms:.2f} ms; control cycle = chunk + {args.exec_horizon} steps")

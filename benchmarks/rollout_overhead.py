@@ -13,11 +13,11 @@ import time
 
 import torch
 
+import msgbench.geometry as g
 from msgbench.policy.api import Chunk
 from msgbench.tasks.env import make_env, root_pose, tcp_pose
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import RolloutConfig, run_episode
-import msgbench.geometry as g
 
 
 class HoldPolicy:

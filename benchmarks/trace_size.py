@@ -25,9 +25,9 @@ from pathlib import Path
 def measure(task: str, root: Path) -> list[dict]:
     import torch
 
-    from msgbench.tasks.recording import get_demos
     from msgbench.policy.replay import DemoReplayPolicy
     from msgbench.tasks.env import make_env
+    from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import get_task
     from msgbench.tasks.rollout import RolloutConfig, run_episode
     from msgbench.tasks.scene_meshes import camera_env_kwargs
@@ -68,7 +68,8 @@ def main() -> None:
     if args.json:
         print(json.dumps(rows, indent=1))
         return
-    print("| task | trace | steps | bodies (vertices) | rollout s | record s | .rrd kB | .npz kB | first episode extra s |")
+    print("| task | trace | steps | bodies (vertices) | rollout s | record s | .rrd kB | .npz kB "
+          "| first episode extra s |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['way']} | {r['steps']} | {r['bodies']} ({r['vertices']}) | {r['rollout_s']:.2f} | "

@@ -12,10 +12,10 @@ import time
 import torch
 
 from msgbench.data.dataset import stream_samples
-from msgbench.tasks.recording import get_demos
 from msgbench.policy.network import NetConfig
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig, build_stream, flow_loss, train_stream
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 
 

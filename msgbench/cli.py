@@ -141,11 +141,11 @@ def train(
     import torch
     from rich.progress import Progress
 
-    from msgbench.tasks.recording import get_demos
     from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
     from msgbench.policy.store import get_stream, stream_path
     from msgbench.policy.stream import StreamConfig
     from msgbench.policy.train import TrainConfig
+    from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import UnknownTaskError, get_task
 
     try:
@@ -274,7 +274,8 @@ def run(
     batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch; "
                               "results do not depend on it)"),
     results: Path = RESULTS_OPTION,
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress: a live display in a terminal, plain lines otherwise"),
+    progress: bool = typer.Option(True, "--progress/--no-progress",
+                                  help="show progress: a live display in a terminal, plain lines otherwise"),
 ) -> None:
     """Run a suite: record demos, train each stream once, evaluate every method, on Ray.
 
@@ -283,12 +284,12 @@ def run(
     retried, then recorded with their traceback, and the suite goes on. Results go to
     results/<suite>/; then `msgbench report <suite>` writes the tables and plots.
     """
+    import signal
+
     from msgbench.run.runner import run_plan
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
     from msgbench.term import make_console
-
-    import signal
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
     console = make_console()

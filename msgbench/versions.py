@@ -12,7 +12,7 @@ Key functions read these as ``versions.X`` at call time (never ``from ... import
 so one place decides and tests can bump a version for a moment.
 """
 
-# Recording demos: tasks/ (experts, motion, env, task specs), data/demos.py. Each task
+# Recording demos: tasks/ (experts, motion, env, task specs, recording.py), data/demos.py. Each task
 # also has its own ``expert_version`` (in its TaskSpec) for a change to one expert alone.
 DEMO_VERSION = 1
 
@@ -21,7 +21,7 @@ DEMO_VERSION = 1
 TRAIN_VERSION = 1
 
 # Evaluating a cell: compose/ (composers, weightings, the fused and batched paths),
-# policy/single.py and api.py, tasks/rollout.py and env.py, perception/, run/stages.py's
+# policy/single.py and api.py, tasks/rollout.py, env.py and scene_variants.py, perception/, run/stages.py's
 # evaluate_cell and build_policy. Bump it whenever a change to composition, rollout or
 # evaluation code changes any result (success, steps, episode rows), batched evaluation
 # included: cells are reused by key, so an unbumped change would be reported as if it

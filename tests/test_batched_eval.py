@@ -8,17 +8,16 @@ import pytest
 import torch
 
 from msgbench.compose.policy import MSGPolicy
-from msgbench.run.stages import EVAL_DTYPE
 from msgbench.policy.baselines import baseline_streams, msg_streams
 from msgbench.policy.replay import DemoReplayPolicy
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
+from msgbench.run.stages import EVAL_DTYPE
 from msgbench.tasks.env import make_env, make_envs, read_frames
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
-
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 SEEDS = [VAL_SEED_START + i for i in range(4)]

@@ -308,8 +308,9 @@ def test_mcmc_on_s3_moves_toward_target():
     The weighted geometric mean about z is N(0.4444, 0.018): std 0.134 rad.
     """
     c = torch.tensor([1.0, 1, 1, 0.3, 0.3, 0.3, 1], dtype=D)
-    mk = lambda mz, sz: gaussian_field(torch.tensor([0, 0, 0, 0, 0, mz, 0], dtype=D),
-                                       torch.tensor([1, 1, 1, 0.01, 0.01, sz, 1], dtype=D), c)
+    def mk(mz, sz):
+        return gaussian_field(torch.tensor([0, 0, 0, 0, 0, mz, 0], dtype=D),
+                              torch.tensor([1, 1, 1, 0.01, 0.01, sz, 1], dtype=D), c)
     streams = [FrameStream(mk(0.4, 0.01), ident(), prior(rot=0.3)),
                FrameStream(mk(0.8, 0.09), ident(), prior(rot=0.3))]
     w = torch.tensor([0.5, 0.5], dtype=D)
@@ -451,7 +452,8 @@ def test_kernels_match_geometry():
     v = torch.randn(200, 7, generator=gen0, dtype=D)
     assert torch.allclose(k.euler(z, v, 0.3), euler_step(z, v, 0.3), atol=1e-14)
     # per-dimension weighted means over F = 3 states, rotations spread up to ~pi
-    states = torch.cat([random_pose(gen0, 40 * 3).reshape(40, 3, 7), torch.randn(40, 3, 1, generator=gen0, dtype=D)], -1)
+    states = torch.cat([random_pose(gen0, 40 * 3).reshape(40, 3, 7),
+                        torch.randn(40, 3, 1, generator=gen0, dtype=D)], -1)
     wts = torch.rand(40, 3, 7, generator=gen0, dtype=D)
     ref, got = weighted_state_mean(states, wts), k.weighted_state_mean(states, wts)
     assert torch.allclose(got[..., [0, 1, 2, 7]], ref[..., [0, 1, 2, 7]], atol=1e-12)
@@ -479,7 +481,8 @@ def random_streams(seed, B=2, F=2):
         m = 0.3 * torch.randn(7, generator=gen0, dtype=D)
         s = 0.01 + 0.1 * torch.rand(7, generator=gen0, dtype=D)
         lv = torch.randn(6, generator=gen0, dtype=D)
-        norm = Normalizer(tuple((0.1 * torch.randn(3, generator=gen0)).tolist()), 0.3 + float(torch.rand(1, generator=gen0)))
+        shift = tuple((0.1 * torch.randn(3, generator=gen0)).tolist())
+        norm = Normalizer(shift, 0.3 + float(torch.rand(1, generator=gen0)))
         field = varying_field(m, s, torch.tensor([0.5] * 3 + [0.3] * 3 + [0.5], dtype=D), lv, gen0)
         out.append(FrameStream(field, random_pose(gen0, B), prior(B=B, T=3, pos=0.5, rot=0.3, grip=0.5), norm=norm))
     return out
@@ -532,7 +535,7 @@ def test_ensemble_mean_across_pi(impl):
     streams = [turn(170, 1.0), turn(-170, -1.0)]
     # zero fields and a 1e-9 prior: each stream's sample is its prior mean, so only the mean acts;
     # sample matching off so that each stream starts from its own prior
-    res = compose(streams, torch.tensor([0.75, 0.25], dtype=D), ComposeConfig("ensemble", steps=1, sample_matching=False),
-                  generator=gen(0), impl=impl)
+    res = compose(streams, torch.tensor([0.75, 0.25], dtype=D),
+                  ComposeConfig("ensemble", steps=1, sample_matching=False), generator=gen(0), impl=impl)
     expect = g.quat_exp(torch.tensor([0.0, 0.0, math.radians(175)], dtype=D))
     assert float(g.quat_angle(res.state[0, 0, 0, 3:7], expect)) < 1e-6

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
+import msgbench.geometry as g
 from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import DemoFileError, load_demo_set
-from msgbench.tasks.recording import get_demos
 from msgbench.data.skills import segment_by_gripper, spans
 from msgbench.policy.replay import DemoReplayPolicy
 from msgbench.tasks.env import make_env
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import RolloutConfig, run_episode
-import msgbench.geometry as g
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 

@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from msgbench import versions
+from msgbench.atomic import write_file
 from msgbench.checksum import SUMS_NAME, ChecksumError, seal, verify_files, verify_folder
 from msgbench.cli import app
 from msgbench.policy.checkpoint import CheckpointError, load_stream, read_metadata, save_stream
@@ -17,9 +18,8 @@ from msgbench.policy.train import build_stream
 from msgbench.provenance import PACKAGES, SOURCE, provenance
 from msgbench.report.build import write_report
 from msgbench.report.tables import Results, commit_lines, provenance_warning
-from msgbench.atomic import write_file
-from msgbench.run.artefacts import local_file, local_folder
 from msgbench.results import CORRUPT, DONE, cell_dir, cell_status
+from msgbench.run.artefacts import local_file, local_folder
 from msgbench.run.results import write_cell
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan

@@ -22,7 +22,8 @@ def _stream(frame, skill, cfg=CFG, seed=0):
 
 
 def _frames():
-    cube = g.make_pose(torch.tensor([[0.1, 0.05, 0.02]], dtype=DT), g.quat_exp(torch.tensor([[0.0, 0.0, 0.7]], dtype=DT)))
+    cube = g.make_pose(torch.tensor([[0.1, 0.05, 0.02]], dtype=DT),
+                       g.quat_exp(torch.tensor([[0.0, 0.0, 0.7]], dtype=DT)))
     goal = g.make_pose(torch.tensor([[-0.1, 0.1, 0.2]], dtype=DT), g.identity_pose(1, dtype=DT)[:, 3:])
     ee = g.make_pose(torch.tensor([[0.0, 0.0, 0.3]], dtype=DT), torch.tensor([[0.0, 1.0, 0.0, 0.0]], dtype=DT))
     return ee, {"EE": ee.clone(), "cube": cube, "goal": goal}

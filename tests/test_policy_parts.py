@@ -42,7 +42,8 @@ def test_unit_conversions_known_values_and_round_trip():
 
 
 def test_normalizer_fit_is_isotropic():
-    pts = torch.randn(500, 3, dtype=DT, generator=torch.Generator().manual_seed(0)) * torch.tensor([0.1, 0.01, 0.01], dtype=DT) + 1
+    spread = torch.tensor([0.1, 0.01, 0.01], dtype=DT)
+    pts = torch.randn(500, 3, dtype=DT, generator=torch.Generator().manual_seed(0)) * spread + 1
     norm = Normalizer.fit(pts)
     assert isinstance(norm.alpha, float)
     assert abs(norm.alpha - float((pts - pts.mean(0)).square().sum(-1).mean().sqrt())) < 1e-12
@@ -66,7 +67,8 @@ def test_normalization_commutes_with_frame_rotation():
 def _state(n, T, seed):
     gen = torch.Generator().manual_seed(seed)
     q = g.quat_exp(torch.randn(n, T, 3, dtype=DT, generator=gen))
-    return torch.cat([torch.randn(n, T, 3, dtype=DT, generator=gen), q, torch.randn(n, T, 1, dtype=DT, generator=gen)], -1)
+    pos, grip = torch.randn(n, T, 3, dtype=DT, generator=gen), torch.randn(n, T, 1, dtype=DT, generator=gen)
+    return torch.cat([pos, q, grip], -1)
 
 
 def test_geodesic_endpoints_and_constant_velocity_integration():
@@ -97,7 +99,8 @@ def test_zero_field_leaves_state_unchanged():
 def test_priors_have_the_intended_statistics():
     norm = Normalizer((0.1, 0.0, 0.2), 0.04)
     n, T = 4000, 2
-    ee = g.make_pose(torch.tensor([[0.3, -0.1, 0.25]], dtype=DT), g.quat_exp(torch.tensor([[0.0, 2.0, 0.5]], dtype=DT))).expand(n, 7)
+    ee = g.make_pose(torch.tensor([[0.3, -0.1, 0.25]], dtype=DT),
+                     g.quat_exp(torch.tensor([[0.0, 2.0, 0.5]], dtype=DT))).expand(n, 7)
     grip = torch.full((n,), -1.0, dtype=DT)
     gen = torch.Generator().manual_seed(0)
     cfg = PriorConfig("pose", pos_std=0.05, rot_std=0.2, grip_std=0.3)
@@ -113,10 +116,12 @@ def test_priors_have_the_intended_statistics():
     assert torch.allclose(std[..., :3].std((0, 1)), torch.ones(3, dtype=DT), rtol=0.05)
     assert abs(float(std[..., 7].std()) - 1) < 0.05
     # mixture: the world image of its samples is the world Gaussian, whatever frame was drawn
-    frames = g.make_pose(torch.randn(5, 3, dtype=DT, generator=gen) * 0.1, g.quat_exp(torch.randn(5, 3, dtype=DT, generator=gen)))
+    frames = g.make_pose(torch.randn(5, 3, dtype=DT, generator=gen) * 0.1,
+                         g.quat_exp(torch.randn(5, 3, dtype=DT, generator=gen)))
     center = torch.tensor([0.2, 0.1, 0.3, 1.0, 0.0, 0.0, 0.0], dtype=DT)
     mix = MixtureData(frames=frames, center=center, pos_std=0.08)
-    zm = sample_prior(PriorConfig("mixture"), norm, ee, grip, T, generator=torch.Generator().manual_seed(3), mixture=mix)
+    zm = sample_prior(PriorConfig("mixture"), norm, ee, grip, T, generator=torch.Generator().manual_seed(3),
+                      mixture=mix)
     local = torch.cat([norm.to_world("position", zm[..., :3]), zm[..., 3:7]], -1)
     spread = [float(norm.to_world("position", zm[..., :3]).std()) for _ in range(1)]
     assert spread[0] > 0.05  # frames differ, so the local samples form a wide mixture
@@ -186,7 +191,8 @@ TINY = StreamConfig(horizon=4, net=NetConfig(kind="mlp", hidden=128, layers=3), 
 def test_trained_stream_matches_a_known_gaussian():
     torch.set_num_threads(1)
     samples, m, s, q_mean = synthetic_samples()
-    model = train_stream(samples, TINY, TrainConfig(steps=3000, batch=256, lr=3e-3, ema=0.95), frame="f", skill=0, task="toy")
+    model = train_stream(samples, TINY, TrainConfig(steps=3000, batch=256, lr=3e-3, ema=0.95),
+                         frame="f", skill=0, task="toy")
     n = 2000
     obs = samples.obs[:1].expand(n, 7)
     z1, _ = model.sample(obs, torch.ones(n, dtype=DT), steps=20, generator=torch.Generator().manual_seed(5))

@@ -4,13 +4,13 @@ import pytest
 import torch
 
 from msgbench.data.dataset import stream_samples
-from msgbench.tasks.recording import get_demos
 from msgbench.policy.baselines import baseline_streams
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig, build_stream, flow_loss
 from msgbench.tasks.env import make_env
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, RolloutConfig, run_episode
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from msgbench.report.build import write_report
-from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.report.tables import Results, ablation_table, main_table, scaling_data
 from msgbench.run.results import write_cell, write_failure
+from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan
 
@@ -31,7 +31,8 @@ def rate(cell) -> float:
     """The chosen success rate of each cell: known answers for every table."""
     base = {"object_frame": 0.2, "msg:flow:exponential": 0.6,
             "msg:flow:exponential+sample_matching=False": 0.3}[cell.method.label()]
-    return base + 0.1 * cell.seed + (0.1 if cell.n_demos == 10 else 0.0) - (0.1 if cell.task.name == "OpenDrawer" else 0)
+    return (base + 0.1 * cell.seed + (0.1 if cell.n_demos == 10 else 0.0)
+            - (0.1 if cell.task.name == "OpenDrawer" else 0))
 
 
 @pytest.fixture(scope="module")

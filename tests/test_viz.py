@@ -196,7 +196,8 @@ def test_viewer_serves_the_episodes_and_the_slider_moves_the_scene(recorded):
         viewer.toggles["carry/goal"].value = False
         assert not viewer.nodes["/world/chunk/streams/carry/goal"].visible
         assert not viewer.nodes["/world/chunk/particles/carry/goal"].visible
-        viewer.picker.value = viewer.picker.options[1 - viewer.episodes.index(find_traces(recorded["cell"] / "particle_2d")[0])]
+        particle = find_traces(recorded["cell"] / "particle_2d")[0]
+        viewer.picker.value = viewer.picker.options[1 - viewer.episodes.index(particle)]
         assert viewer.trace.meta["weighting"] == "logvar_2d" and viewer.slider.value == 0
         assert "/world/chunk/particles/grasp/cube" not in viewer.nodes  # K=1: no particles
         # the picker's labels: task, method, seed and outcome; the outcome filter
@@ -364,7 +365,8 @@ def test_scene_meshes_are_the_simulators_own_geometry():
         assert np.allclose(np.abs(meshes["cube"]["vertices"]), half, atol=1e-6) and len(meshes["cube"]["vertices"]) == 8
         radius = np.linalg.norm(meshes["goal_site"]["vertices"], axis=1)  # visual only: the goal marker's sphere
         assert np.allclose(radius, float(u.goal_thresh), rtol=1e-3)
-        assert np.allclose(meshes["cube"]["color"], [1, 0, 0, 1]) and np.allclose(meshes["goal_site"]["color"], [0, 1, 0, 1])
+        assert np.allclose(meshes["cube"]["color"], [1, 0, 0, 1])
+        assert np.allclose(meshes["goal_site"]["color"], [0, 1, 0, 1])
         for link in LINKS:
             assert np.allclose(meshes[link]["color"][:3], ARM, atol=0.01), link
         # a render-capable env gives the same meshes and colours from its own materials

@@ -41,8 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import torch
-
 from msgbench.compose import fused
 from msgbench.compose.config import COMPOSERS, ComposeConfig, ComposeResult
 from msgbench.compose.reference import (

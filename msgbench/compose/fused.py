@@ -69,7 +69,8 @@ class FrameMaps:
         one = torch.ones(B, F, 1, 1, dtype=d)
         eye3 = torch.eye(3, dtype=d).expand(B, F, 3, 3)
         L = k.left_matrix(frames[..., 3:])  # q_f * .
-        origin = frames[..., :3] + (R @ shift.expand(B, F, 3)[..., None])[..., 0]  # world position of the model-unit origin
+        # world position of the model-unit origin
+        origin = frames[..., :3] + (R @ shift.expand(B, F, 3)[..., None])[..., 0]
         zero5 = torch.zeros(B, F, 5, dtype=d)
         # column-vector forms, then transposed for rows
         to_world = _block(alpha * R, L, one)
@@ -173,7 +174,7 @@ class _Fields:
 
 
 def _result(state, prog, w, samples, states, nfe, out: torch.dtype) -> ComposeResult:
-    cast = (lambda x: None if x is None else x.to(out))
+    cast = (lambda x: None if x is None else x.to(out))  # noqa: E731
     return ComposeResult(state=cast(state), progress=cast(prog), weights=cast(w), stream_samples=cast(samples),
                          states=None if states is None else [cast(s) for s in states], nfe=nfe)
 

@@ -40,8 +40,8 @@ class CameraConfig:
 
         pose = sapien_utils.look_at(list(self.eye), list(self.target))
         raw = pose.raw_pose.reshape(-1, 7)[0].tolist()  # [x, y, z, qw, qx, qy, qz]
-        return {"render_backend": "cpu",
-                    "sensor_configs": {self.uid: {"width": self.width, "height": self.height, "fov": self.fov, "pose": raw}}}
+        sensor = {"width": self.width, "height": self.height, "fov": self.fov, "pose": raw}
+        return {"render_backend": "cpu", "sensor_configs": {self.uid: sensor}}
 
 
 @dataclasses.dataclass

@@ -24,7 +24,8 @@ def symmetry_group(symmetry: str | Rotation | None) -> Rotation:
     return Rotation.create_group(symmetry, axis="Z")
 
 
-def frame_error(est: np.ndarray, gt: np.ndarray, symmetry: str | Rotation | None = None) -> tuple[np.ndarray, np.ndarray]:
+def frame_error(est: np.ndarray, gt: np.ndarray,
+                symmetry: str | Rotation | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Position and rotation error of estimated frames.
 
     The rotation error is the smallest geodesic angle between the estimate and the ground

@@ -39,10 +39,6 @@ class ObjectReference:
     uv: np.ndarray
     radius: float
 
-    @property
-    def n_keypoints(self) -> int:
-        return len(self.local)
-
 
 def to_local(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(N, 3) world points -> coordinates in the frame ``pose`` (7,) [x, y, z, qw, qx, qy, qz]."""

@@ -139,7 +139,8 @@ class KeypointFrameSource:
         self.references = dict(references)
         self.backbone = backbone
         self.camera_uid, self.stride, self.min_height = camera_uid, int(stride), float(min_height)
-        self.threshold, self.min_inliers, self.min_confidence = float(threshold), int(min_inliers), float(min_confidence)
+        self.threshold, self.min_inliers = float(threshold), int(min_inliers)
+        self.min_confidence = float(min_confidence)
         self.min_score, self.verify_score = float(min_score), float(verify_score)
         self.orientations_tried, self.seed = int(orientations_tried), int(seed)
         self.spec = None
@@ -256,8 +257,9 @@ class KeypointFrameSource:
         Each reference keypoint is moved by the fit and projected into the image. It is
         visible if the query pixel there lies within ``2 threshold`` of it in 3D (not
         occluded, not off the object), and found if also its descriptor matches at
-        ``verify_score`` (reference variants: the fit's orientation and its two neighbours). Unlike the RANSAC inliers this uses every keypoint, so
-        it tells apart fits that agree with few matches (a cube turned by 180 degrees).
+        ``verify_score`` (reference variants: the fit's orientation and its two neighbours).
+        Unlike the RANSAC inliers this uses every keypoint, so it tells apart fits that agree
+        with few matches (a cube turned by 180 degrees).
         """
         pts = fit.apply(ref.local)
         q = query.nearest(query.frame.project(pts))

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+
 def episode_seed(seed: int, episode: int) -> int:
     """A 63-bit seed for episode ``episode`` of a policy seeded ``seed``: distinct pairs give
     unrelated streams (numpy's SeedSequence hashing), and it is stable across machines."""

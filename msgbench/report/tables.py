@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.frames import EE_FRAME
 from msgbench.provenance import short
 from msgbench.results import DONE, FAILED, cell_dir, collect_table
+from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 from msgbench.tasks.registry import get_task

@@ -41,7 +41,6 @@ from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
 from msgbench.tasks.scene_meshes import camera_env_kwargs
 from msgbench.viz.record import record_episode
 
-
 # Streams evaluate in float64. In float32 a network's output for one row changes by about
 # 1e-7 with the number of rows beside it (oneDNN/MKL pick kernels by batch size), and
 # contact physics grows that to centimetres within 30 steps: an episode's result would

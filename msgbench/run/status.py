@@ -10,9 +10,9 @@ from typing import Any
 from msgbench.checksum import ChecksumError, verify_folder
 from msgbench.data.demos import load_demo_set
 from msgbench.policy.checkpoint_header import CheckpointError, verify_checkpoint
+from msgbench.results import CORRUPT, DONE, FAILED, MISSING, cell_dir, cell_status, retry_counts
 from msgbench.run import rates
 from msgbench.run.stages import n_samples
-from msgbench.results import CORRUPT, DONE, FAILED, MISSING, cell_dir, cell_status, retry_counts
 from msgbench.suite.plan import DemoJob, Plan, StreamJob, make_plan
 from msgbench.suite.schema import Suite
 
@@ -58,7 +58,8 @@ def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers:
     demos = {c.demos.key: c.demos for c in todo}
     to_train = [j for j in streams.values() if not stream_cached(j, cache)]
     to_record = [j for j in demos.values() if not demos_cached(j, cache)]
-    est = rates.estimate(plan, todo, to_record, to_train, rates.load_rates(cache), workers=workers or os.cpu_count() or 1)
+    est = rates.estimate(plan, todo, to_record, to_train, rates.load_rates(cache),
+                         workers=workers or os.cpu_count() or 1)
     return dict(cells=len(plan.cells), cells_done=len(plan.cells) - len(todo),
                 streams=len(plan.stream_jobs), streams_to_train=len(to_train), demos_to_record=len(to_record),
                 episodes=sum(len(c.eval_seeds) for c in todo), estimate=est)

@@ -6,10 +6,10 @@ from typing import Any
 
 import torch
 
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.batch import CpuEnvs, GpuEnvs, scene_builds
 from msgbench.tasks.motion import DTYPE, world_pose
 from msgbench.tasks.scene_variants import SceneOptions, scene_env_id
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import FrameReader, TaskSpec
 from msgbench.tasks.variation import SpawnScale, Variation, scaled_env_id
 

@@ -21,7 +21,6 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-
 SCENE_OPTIONS = ("textured", "instance", "clutter", "environment")
 
 

@@ -142,8 +142,8 @@ def _log_static(rec, trace: EpisodeTrace) -> None:
     for k, skill in enumerate(trace.skill_names):
         for f, label in enumerate(trace.labels(k)):
             for g in GROUPS:
-                rec.log(["weights", g, skill, label], rr.SeriesLines(colors=[stream_color(f)], names=f"{skill}/{label}"),
-                        static=True)
+                series = rr.SeriesLines(colors=[stream_color(f)], names=f"{skill}/{label}")
+                rec.log(["weights", g, skill, label], series, static=True)
     rec.log("progress/predicted", rr.SeriesLines(names="composed progress"), static=True)
     m = trace.meta
     text = "\n".join([f"# {m['task']} seed {m['seed']}: {'success' if m['success'] else 'failure'}",

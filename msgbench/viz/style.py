@@ -12,7 +12,3 @@ GROUP_STYLES = {"position": "-", "rotation": "--", "gripper": ":"}
 def stream_color(f: int) -> tuple[int, int, int]:
     """RGB 0..255 of the stream at place ``f`` of its skill (0: the source)."""
     return STREAM_COLORS[f % len(STREAM_COLORS)]
-
-
-def rgb01(color: tuple[int, int, int]) -> tuple[float, float, float]:
-    return tuple(c / 255 for c in color)

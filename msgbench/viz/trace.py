@@ -191,7 +191,8 @@ class EpisodeTrace:
         composed = np.full((C, T, 7), np.nan)
         composed_grip, progress = np.full((C, T), np.nan), np.full((C, T), np.nan)
         for c, chunk in enumerate(episode.chunks or []):
-            composed[c], composed_grip[c], progress[c] = _np(chunk.poses[0]), _np(chunk.gripper[0]), _np(chunk.progress[0])
+            composed[c], composed_grip[c] = _np(chunk.poses[0]), _np(chunk.gripper[0])
+            progress[c] = _np(chunk.progress[0])
         n_frames = [len(s.frames) for s in spec.skills]
         F_call = np.array([_n_streams(d, n_frames[k]) for d, k in zip(diags, call_skill)], dtype=np.int64)
         F = max(1, int(F_call.max(initial=1)))

@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-
 from mani_skill.utils.registration import register_env
 
 from msgbench.tasks.custom.open_drawer import X_TO_Z, ArticulatedTableEnv, add_box, add_vertical_cylinder, material

@@ -7,10 +7,10 @@ import math
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import GRIPPER_OPEN, Motion
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF_LENGTH = 0.12  # the env's peg_half_length: an upright peg's centre height

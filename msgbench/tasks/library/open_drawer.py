@@ -6,10 +6,10 @@ import numpy as np
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import sapien_to_tensor
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 PULL_FRACTION = 0.8  # of the joint's travel; success needs the env's open_fraction (0.6)

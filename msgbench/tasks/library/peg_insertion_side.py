@@ -10,10 +10,10 @@ from __future__ import annotations
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import carry_target, grasp_pose, raised
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 X_AXIS = torch.tensor([[1.0, 0.0, 0.0]], dtype=DTYPE)

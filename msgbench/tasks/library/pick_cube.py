@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import Motion
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
 from msgbench.tasks.motion import GRIPPER_OPEN, Motion
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 RADIUS = 0.02  # sphere radius; the bin's inner half-width is the same, so it centres itself

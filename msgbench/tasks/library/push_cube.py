@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.motion import GRIPPER_CLOSED, Motion
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF = 0.02  # cube half size

@@ -11,10 +11,10 @@ import math
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.library.open_drawer import DOWN, facing_grasp
 from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, GRIPPER_OPEN, Motion
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF = 0.02  # cube half size (m)

@@ -8,10 +8,10 @@ import numpy as np
 import torch
 
 import msgbench.geometry as g
+from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.library.open_drawer import DOWN, axes, facing_grasp, offset_along
 from msgbench.tasks.motion import GRIPPER_CLOSED, Motion, world_pose
-from msgbench.frames import EE_FRAME
 from msgbench.tasks.spec import Skill, TaskSpec
 
 TURN = np.pi / 3 + 0.2  # rad; success needs the env's success_angle (pi/3)
