@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # annotations only: reading results needs no plan code
 
 DONE, FAILED, MISSING, CORRUPT = "done", "failed", "missing", "corrupt"
 RETRY_EVENT = "retry"
+EVENTS_NAME = "events.jsonl"
 
 
 def cell_dir(suite_dir: Path, key: str) -> Path:
@@ -59,7 +60,7 @@ def verify_cell(suite_dir: Path, key: str, suite: str | None = None) -> None:
 
 
 def read_events(suite_dir: Path) -> list[dict[str, Any]]:
-    path = Path(suite_dir) / "events.jsonl"
+    path = Path(suite_dir) / EVENTS_NAME
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

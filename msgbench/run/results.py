@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from msgbench.checksum import seal
-from msgbench.results import DONE, FAILED, cell_dir
+from msgbench.results import DONE, EVENTS_NAME, FAILED, cell_dir
 from msgbench.run.artefacts import write_folder
 from msgbench.stats import wilson_interval
 from msgbench.suite.plan import Cell
@@ -51,7 +51,7 @@ class EventLog:
     """Append-only record of what a run did; tests read it to check sharing and resume."""
 
     def __init__(self, suite_dir: Path, run_id: str):
-        self.path = Path(suite_dir) / "events.jsonl"
+        self.path = Path(suite_dir) / EVENTS_NAME
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.run_id = run_id
 
