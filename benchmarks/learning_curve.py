@@ -31,7 +31,6 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.data.dataset import stream_samples
-from msgbench.data.demos import get_demos
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams
 from msgbench.policy.network import NetConfig
@@ -39,9 +38,10 @@ from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
-from msgbench.report.stats import wilson_interval
 from msgbench.run.stages import EVAL_DTYPE
+from msgbench.stats import wilson_interval
 from msgbench.tasks.env import make_envs
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
 

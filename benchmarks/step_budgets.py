@@ -15,7 +15,7 @@ import argparse
 import numpy as np
 import torch
 
-from msgbench.data.demos import get_demos
+from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import all_tasks
 
 

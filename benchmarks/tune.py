@@ -21,9 +21,9 @@ import sys
 from pathlib import Path
 
 from msgbench.provenance import provenance
-from msgbench.report.stats import wilson_interval
-from msgbench.run.results import DONE, collect_table
+from msgbench.results import DONE, collect_table
 from msgbench.run.runner import run_plan
+from msgbench.stats import wilson_interval
 from msgbench.suite.loader import SuiteError, load_suite
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Method

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from msgbench.report.build import write_report
-from msgbench.report.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.report.tables import Results, ablation_table, main_table, scaling_data
 from msgbench.run.results import write_cell, write_failure
+from msgbench.stats import bootstrap_mean_ci, wilson_interval
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan
 
@@ -31,7 +31,8 @@ def rate(cell) -> float:
     """The chosen success rate of each cell: known answers for every table."""
     base = {"object_frame": 0.2, "msg:flow:exponential": 0.6,
             "msg:flow:exponential+sample_matching=False": 0.3}[cell.method.label()]
-    return base + 0.1 * cell.seed + (0.1 if cell.n_demos == 10 else 0.0) - (0.1 if cell.task.name == "OpenDrawer" else 0)
+    return (base + 0.1 * cell.seed + (0.1 if cell.n_demos == 10 else 0.0)
+            - (0.1 if cell.task.name == "OpenDrawer" else 0))
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +96,8 @@ def test_report_files(results):
     suite, plan, suite_dir, root = results
     md_path, html_path = write_report(suite, suite_dir, root / "reports")
     md, html = md_path.read_text(), html_path.read_text()
-    for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)", "## Success at the end (5 demos)", "## Ablation deltas (10 demos)",
+    for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)",
+                    "## Success at the end (5 demos)", "## Ablation deltas (10 demos)",
                     "## Data scaling", "## Failed and missing cells"):
         assert section in md, section
     assert "ValueError: a real error" in md and "missing" in md

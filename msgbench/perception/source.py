@@ -38,6 +38,7 @@ from msgbench.perception.reference import (
     ObjectReference,
     build_reference,
 )
+from msgbench.tasks.env import make_env
 
 TABLE_HEIGHT = 0.0  # world z of the table top in every msgbench task
 
@@ -138,7 +139,8 @@ class KeypointFrameSource:
         self.references = dict(references)
         self.backbone = backbone
         self.camera_uid, self.stride, self.min_height = camera_uid, int(stride), float(min_height)
-        self.threshold, self.min_inliers, self.min_confidence = float(threshold), int(min_inliers), float(min_confidence)
+        self.threshold, self.min_inliers = float(threshold), int(min_inliers)
+        self.min_confidence = float(min_confidence)
         self.min_score, self.verify_score = float(min_score), float(verify_score)
         self.orientations_tried, self.seed = int(orientations_tried), int(seed)
         self.spec = None
@@ -165,8 +167,6 @@ class KeypointFrameSource:
         Raises:
             RuntimeError: the re-rendered frame does not reproduce the demo's first state.
         """
-        from msgbench.tasks.env import make_env
-
         camera = camera or CameraConfig()
         warm_renderer()
         bb = make_backbone(backbone, **(backbone_options or {})) if isinstance(backbone, str) else backbone
@@ -257,8 +257,9 @@ class KeypointFrameSource:
         Each reference keypoint is moved by the fit and projected into the image. It is
         visible if the query pixel there lies within ``2 threshold`` of it in 3D (not
         occluded, not off the object), and found if also its descriptor matches at
-        ``verify_score`` (reference variants: the fit's orientation and its two neighbours). Unlike the RANSAC inliers this uses every keypoint, so
-        it tells apart fits that agree with few matches (a cube turned by 180 degrees).
+        ``verify_score`` (reference variants: the fit's orientation and its two neighbours).
+        Unlike the RANSAC inliers this uses every keypoint, so it tells apart fits that agree
+        with few matches (a cube turned by 180 degrees).
         """
         pts = fit.apply(ref.local)
         q = query.nearest(query.frame.project(pts))

@@ -23,7 +23,6 @@ from msgbench.policy.stream import StreamConfig, StreamModel
 from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
-
 SCHEDULES = ("cosine", "constant")
 
 
