@@ -427,10 +427,10 @@ def test_flow_composition_finds_a_common_mode_where_the_ensemble_does_not():
     assert near["mcmc"] > near["flow"]
 
 
-# ------------------------------------------------------------------ fused vs reference
+# ------------------------------------------------------------------ the two backends agree
 def test_kernels_match_geometry():
     from msgbench.compose import kernels as k
-    from msgbench.compose.reference import weighted_state_mean
+    from msgbench.compose.mean import weighted_state_mean
     from msgbench.policy.flow import euler_step
 
     gen0 = gen(20)
@@ -453,7 +453,7 @@ def test_kernels_match_geometry():
     # per-dimension weighted means over F = 3 states, rotations spread up to ~pi
     states = torch.cat([random_pose(gen0, 40 * 3).reshape(40, 3, 7), torch.randn(40, 3, 1, generator=gen0, dtype=D)], -1)
     wts = torch.rand(40, 3, 7, generator=gen0, dtype=D)
-    ref, got = weighted_state_mean(states, wts), k.weighted_state_mean(states, wts)
+    ref, got = weighted_state_mean(states, wts), weighted_state_mean(states, wts, quat=k)
     assert torch.allclose(got[..., [0, 1, 2, 7]], ref[..., [0, 1, 2, 7]], atol=1e-12)
     assert float(g.quat_angle(got[..., 3:7], ref[..., 3:7]).max()) < 1e-8
 
@@ -500,11 +500,44 @@ def assert_same_result(a, b, *, atol, rot_atol):
 WEIGHTINGS_UNDER_TEST = ["exponential", "linear", "logvar_6d", "logvar_2d", "particle_2d", "particle_6d", "fixed"]
 
 
+def test_backend_operations_agree():
+    # Each operation of the backend protocol, fused (batched maps, kernels) against the
+    # reference (per stream, msgbench.geometry), float64: equal to rounding (1e-12).
+    from msgbench.compose import kernels as k
+    from msgbench.compose.fused import FusedBackend
+    from msgbench.compose.reference import ReferenceBackend
+
+    streams = random_streams(33, B=2, F=3)
+    fused, ref = FusedBackend(streams), ReferenceBackend(streams)
+    gen0 = gen(34)
+    Z = torch.cat([random_pose(gen0, 2 * 4 * 3 * 3).reshape(2, 4, 3, 3, 7), torch.randn(2, 4, 3, 3, 1, generator=gen0,
+                                                                                      dtype=D)], -1)
+    v = torch.randn(2, 4, 3, 3, 7, generator=gen0, dtype=D)
+    for L in (6, 2):
+        lv = torch.randn(2, 4, 3, 3, L, generator=gen0, dtype=D)
+        assert torch.allclose(fused.logvar_to_world(lv), ref.logvar_to_world(lv), atol=1e-12)
+    for shared in (Z[..., :1, :], Z):  # one state read by every stream, or one each
+        for a, b in ((fused.to_model(shared), ref.to_model(shared)), (fused.to_world(shared), ref.to_world(shared))):
+            assert torch.allclose(a[..., [0, 1, 2, 7]], b[..., [0, 1, 2, 7]], atol=1e-12)
+            assert float(g.quat_angle(a[..., 3:7], b[..., 3:7]).max()) < 1e-9
+        assert torch.allclose(ref.to_world(ref.to_model(shared))[..., :3], shared[..., :3].expand_as(Z[..., :3]),
+                              atol=1e-12)
+    assert torch.allclose(fused.velocity_to_world(v), ref.velocity_to_world(v), atol=1e-12)
+    assert torch.allclose(fused.euler(Z, v, 0.3), ref.euler(Z, v, 0.3), atol=1e-12)
+    scale = torch.rand(7, generator=gen0, dtype=D)
+    eps = torch.randn(2, 4, 3, 1, 7, generator=gen0, dtype=D)
+    assert torch.allclose(fused.source_noise(scale)(eps), ref.source_noise(scale)(eps), atol=1e-12)
+    q = Z[..., 3:7]
+    assert torch.allclose(fused.fixed_left(k.quat_conj(q))(q.flip(1)), ref.fixed_left(g.quat_conj(q))(q.flip(1)),
+                          atol=1e-12)
+    assert fused.quat is k and ref.quat is g.quaternion
+
+
 @pytest.mark.parametrize("composer", ["ensemble", "flow", "mcmc", "mcmc_matched_steps"])
 @pytest.mark.parametrize("weighting", WEIGHTINGS_UNDER_TEST)
 @pytest.mark.parametrize("matched", [True, False])
-def test_fused_composers_match_the_reference(composer, weighting, matched):
-    # float64 fields: both paths compute in float64, so they agree to rounding (1e-9)
+def test_backends_compose_alike(composer, weighting, matched):
+    # float64 fields: both backends compute in float64, so they agree to rounding (1e-9)
     w = torch.tensor([[0.2, 0.7], [0.8, 0.3]], dtype=D) if weighting == "fixed" else weighting
     cfg = ComposeConfig(composer, steps=6, particles=4, mcmc_steps=2, eta=0.05, sample_matching=matched,
                         keep_states=True)

@@ -238,12 +238,12 @@ def test_mcmc_moves_mixture_prior_samples_toward_the_composed_target():
     assert out["mcmc3"] < 0.7 * out["flow"] and out["mcmc20"] < 0.02, out
 
 
-# ------------------------------------------------------------------ (d) fused = reference
+# ------------------------------------------------------------------ (d) the two backends agree
 @pytest.mark.parametrize("composer", COMPOSERS)
 @pytest.mark.parametrize("weighting", ["exponential", "logvar_6d", "particle_2d"])
 @pytest.mark.parametrize("matched", [True, False])
-def test_fused_composers_match_the_reference_on_mixture_priors(composer, weighting, matched):
-    # float64 fields: both paths compute in float64 and agree to rounding (1e-9)
+def test_backends_compose_alike_on_mixture_priors(composer, weighting, matched):
+    # float64 fields: both backends compute in float64 and agree to rounding (1e-9)
     for data_scale in (None, (0.2, 0.1, 0.3)):
         cfg = ComposeConfig(composer, steps=6, particles=4, mcmc_steps=2, eta=0.05, sample_matching=matched,
                             data_scale=data_scale)
@@ -289,7 +289,7 @@ def test_skill_streams_must_share_the_mixture_prior():
 def test_msg_policy_of_trained_mixture_streams(pick_demos, demo_cache):
     # Tiny streams trained 200 steps with the mixture prior on three real PickCube demos; each
     # composer predicts finite unit-quaternion chunks from a demo's start state, and the fused
-    # path agrees with the reference to float32 rounding (1e-5), as on pose-prior streams.
+    # backend agrees with the reference to float32 rounding (1e-5), as on pose-prior streams.
     from msgbench.compose.policy import MSGPolicy
     from msgbench.policy.baselines import msg_streams
     from msgbench.policy.network import NetConfig

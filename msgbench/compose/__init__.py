@@ -1,9 +1,12 @@
 """Inference-time composition of streams: composers (ensemble, flow, flow+MCMC) and weightings.
 
 See ``composers`` (what is sampled), ``weights`` (schedules, logvar, particle) and
-``streams`` (the world-frame view of one stream that every composer works on). The maths
-is written twice: ``reference`` plainly, ``fused`` fast (``kernels``: quaternion ops for
-the hot loops; ``batched``: how the F networks are evaluated); the tests hold them equal.
+``streams`` (the world-frame view of one stream that every composer works on, with its
+``priors``). The control flow of every composer is written once in ``solvers``, with the
+``scores`` and the final ``mean``, over a backend (``backend``): ``reference`` (each
+stream through ``msgbench.geometry``) or ``fused`` (batched frame maps and ``kernels``:
+quaternion ops for the hot loops); ``batched`` picks how the F networks are evaluated.
+The tests hold the two backends equal.
 """
 
 from msgbench.compose.composers import (
@@ -11,34 +14,26 @@ from msgbench.compose.composers import (
     ComposeConfig,
     ComposeResult,
     compose,
-    endpoint_estimates,
-    stream_scores,
     weighted_state_mean,
 )
-from msgbench.compose.streams import (
-    FieldOut,
-    FrameStream,
-    GaussianPrior,
-    MixturePrior,
-    StreamEval,
-    from_stream_model,
-)
+from msgbench.compose.priors import GaussianPrior, MixturePrior
+from msgbench.compose.streams import FieldOut, FrameStream, StreamEval, from_stream_model
 from msgbench.compose.weights import (
     SCHEDULES,
     WEIGHTINGS,
     Weighting,
     WeightInputs,
-    expand_weights,
     logvar_weights,
     make_weighting,
     particle_variance,
     particle_weights,
     schedule,
+    to_velocity_dims,
 )
 
 __all__ = [
     "COMPOSERS", "SCHEDULES", "WEIGHTINGS", "ComposeConfig", "ComposeResult", "FieldOut", "FrameStream",
-    "GaussianPrior", "MixturePrior", "StreamEval", "WeightInputs", "Weighting", "compose", "endpoint_estimates",
-    "expand_weights", "from_stream_model", "logvar_weights", "make_weighting", "particle_variance",
-    "particle_weights", "schedule", "stream_scores", "weighted_state_mean",
+    "GaussianPrior", "MixturePrior", "StreamEval", "WeightInputs", "Weighting", "compose", "from_stream_model",
+    "logvar_weights", "make_weighting", "particle_variance", "particle_weights", "schedule", "to_velocity_dims",
+    "weighted_state_mean",
 ]

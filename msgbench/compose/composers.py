@@ -2,9 +2,8 @@
 
 All composers work on real flow states, world frame, shape (B, K, T, 8) = [pos(3) m,
 quat wxyz(4), gripper(1)], with K particles batched in every stream evaluation. Streams
-are :class:`~msgbench.compose.streams.FrameStream` (or anything with ``evaluate``,
-``sample_prior_world`` and ``prior_world``). Weights are (..., F, 7) over the velocity
-dims [x, y, z, rx, ry, rz, gripper] (see ``weights``).
+are :class:`~msgbench.compose.streams.FrameStream`. Weights are (..., F, 7) over the
+velocity dims [x, y, z, rx, ry, rz, gripper] (see ``weights``).
 
 Internally the state is Z (B, K, T, F', 8): F' = 1 with sample matching (one shared
 state), F' = F without (one state per stream, the paper's "w/o sample matching").
@@ -26,31 +25,27 @@ Stream f is evaluated at Z[..., min(f, F'-1), :].
   (s: prior std, stream mean of s^2; c: data scale, default s), and
   ``z <- z Exp(h score + sqrt(2h) eps)``. Under a ``mixture`` prior mu_f is not known
   from v: the score uses the responsibility-weighted component means, an APPROXIMATION
-  (``reference.mixture_scores``). Without matching (our extension, DESIGN.md
+  (``scores``). Without matching (our extension, DESIGN.md
   defines it only for ensemble and flow) each state gets the composed score at its own
   states and its own noise.
 - ``mcmc_matched_steps``: ``flow`` with steps * (M + 1) Euler steps, the same number of
   network evaluations as ``mcmc``.
 
-Two implementations of the same maths: ``reference`` (plain, through each stream's
-``evaluate`` and ``msgbench.geometry``) and ``fused`` (batched frame maps, the loop in
-the fields' dtype; the default for FrameStreams). The tests hold them equal.
+The control flow is written once (``solvers``) over a backend (``backend``): ``fused``
+(batched frame maps, the loop in the fields' dtype; the default for FrameStreams of one
+batch) or ``reference`` (each stream through ``msgbench.geometry``). The tests hold them equal.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import torch
-
-from msgbench.compose import fused
 from msgbench.compose.config import COMPOSERS, ComposeConfig, ComposeResult
-from msgbench.compose.reference import (
-    compose_reference,
-    endpoint_estimates,
-    stream_scores,
-    weighted_state_mean,
-)
+from msgbench.compose.fused import FusedBackend, supports
+from msgbench.compose.mean import weighted_state_mean
+from msgbench.compose.reference import ReferenceBackend
+from msgbench.compose.solvers import solve
+from msgbench.compose.streams import FrameStream
 from msgbench.compose.weights import make_weighting
 from msgbench.policy import rng
 
@@ -62,14 +57,14 @@ def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, 
     """Compose F >= 2 streams into one world-frame sample.
 
     Args:
-        streams: F >= 2 world-frame streams (``FrameStream``), stream 0 the source.
+        streams: F >= 2 FrameStreams, stream 0 the source.
         weighting: a weighting name (``weights.WEIGHTINGS``), a ``Weighting``, or fixed
             weights (F,) / (..., F, G), G in {1, 2, 6, 7}.
         cfg: a ComposeConfig; keyword overrides replace its fields.
         generator: seeds every draw (prior noise, Langevin noise): a torch.Generator, or
             ``rng.EpisodeGenerators`` with one generator per env row (batch-independent draws).
-        impl: "fused" (default; streams that are not FrameStreams fall back to the
-            reference) or "reference".
+        impl: the backend: "fused" (default; FrameStreams whose frames differ in batch size
+            fall back to the reference) or "reference".
 
     Returns:
         ComposeResult; ``state`` is (B, K, T, 8) in world.
@@ -82,10 +77,11 @@ def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, 
         raise ValueError(f"composition needs F >= 2 streams, got {F}; pass a single stream straight through")
     if impl not in IMPLS:
         raise ValueError(f"unknown compose impl {impl!r}; allowed: {', '.join(IMPLS)}")
-    if impl == "fused" and fused.supports(streams):
-        return fused.compose_fused(streams, weighting, cfg, generator)
-    return compose_reference(streams, weighting, cfg, generator)
+    if not all(isinstance(s, FrameStream) for s in streams):
+        raise TypeError("compose takes FrameStreams (msgbench.compose.streams), got "
+                        + ", ".join(sorted({type(s).__name__ for s in streams})))
+    backend = FusedBackend(streams) if impl == "fused" and supports(streams) else ReferenceBackend(streams)
+    return solve(backend, weighting, cfg, generator)
 
 
-__all__ = ["COMPOSERS", "IMPLS", "ComposeConfig", "ComposeResult", "compose", "endpoint_estimates",
-           "stream_scores", "weighted_state_mean"]
+__all__ = ["COMPOSERS", "IMPLS", "ComposeConfig", "ComposeResult", "compose", "weighted_state_mean"]

@@ -1,10 +1,12 @@
-"""Quaternion and pose kernels for the composers' hot loops (wxyz, batched, no validation).
+"""Quaternion and pose kernels for the fused backend's hot loops (wxyz, batched, no validation).
 
 ``msgbench.geometry`` is the reference: it validates its inputs and goes through roma's
 xyzw functions, which costs 30 to 60 us per call at the composers' sizes (B K T = 16
 poses). Inside the Euler loops those calls added up to about the network's own cost, so
-these kernels do the same maths in a handful of tensor ops each. ``tests/test_compose.py``
-checks each one against ``msgbench.geometry``.
+these kernels do the same maths in a handful of tensor ops each. The module has
+``geometry.quaternion``'s names (``quat_mul``, ``quat_exp``, ``quat_log``, ``quat_conj``), so
+either module serves as a backend's quaternion operations. ``tests/test_compose.py`` checks
+each kernel against ``msgbench.geometry``.
 
 Rules they follow: quaternions are unit wxyz; tangents are body-frame rotation vectors;
 ``Log`` takes the shortest arc, so q and -q agree.
@@ -88,46 +90,3 @@ def euler(z: torch.Tensor, v: torch.Tensor, dt: float | torch.Tensor) -> torch.T
     dv = v * dt
     q = normalise(quat_mul(z[..., 3:7], quat_exp(dv[..., 3:6])))
     return torch.cat([z[..., :3] + dv[..., :3], q, z[..., 7:] + dv[..., 6:]], dim=-1)
-
-
-def karcher_mean(q: torch.Tensor, w: torch.Tensor, *, iters: int = 20, tol: float = 1e-9) -> torch.Tensor:
-    """Per-axis weighted tangent (Karcher) mean of rotations: ``geometry.weighted_pose_mean``'s
-    rotation part, without its input checks.
-
-    Args:
-        q: (..., N, 4) wxyz unit.
-        w: (..., N, 3) non-negative, summing to 1 over N per axis (broadcastable).
-        iters, tol: as ``weighted_pose_mean`` (stop when the largest update, radians,
-            falls below tol).
-
-    Returns:
-        (..., 4): starts from the sample of largest total weight.
-    """
-    w = w.expand(*q.shape[:-1], 3)
-    lead = w.sum(-1).argmax(dim=-1, keepdim=True)
-    mean = torch.gather(q, -2, lead.unsqueeze(-1).expand(*lead.shape, 4)).squeeze(-2)
-    for _ in range(iters):
-        step = (w * quat_log(quat_mul(quat_conj(mean).unsqueeze(-2), q))).sum(-2)
-        mean = quat_mul(mean, quat_exp(step))
-        if float(step.detach().abs().max()) < tol:
-            break
-    return mean
-
-
-def weighted_state_mean(states: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Per-dimension weighted mean of flow states over streams (``composers.weighted_state_mean``).
-
-    states: (..., F, 8) [pos, quat wxyz, gripper]; w: (..., F, 7) over [x, y, z, rx, ry, rz,
-    gripper], non-negative, broadcastable -> (..., 8).
-
-    Raises:
-        ValueError: a negative weight, or a dimension whose weights sum to 0.
-    """
-    w = w.to(states.dtype).expand(*states.shape[:-1], 7)
-    total = w.sum(-2, keepdim=True)
-    if bool((w < 0).any()) or bool((total[..., :6] <= 0).any()):
-        raise ValueError("weights must be non-negative, with a positive total over the streams per pose dimension")
-    w = w / total.clamp_min(1e-12)
-    lin = (w[..., [0, 1, 2, 6]] * states[..., [0, 1, 2, 7]]).sum(-2)
-    q = karcher_mean(states[..., 3:7], w[..., 3:6])
-    return torch.cat([lin[..., :3], q, lin[..., 3:]], dim=-1)

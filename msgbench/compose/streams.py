@@ -26,8 +26,10 @@ from collections.abc import Callable
 import torch
 
 import msgbench.geometry as g
+from msgbench.compose.priors import GaussianPrior, MixturePrior
 from msgbench.policy import rng
-from msgbench.policy.flow import join, split
+from msgbench.policy.flow import join
+from msgbench.policy.priors import model_std
 from msgbench.policy.units import Normalizer
 
 
@@ -50,80 +52,6 @@ class StreamEval:
     velocity: torch.Tensor
     progress: torch.Tensor | None = None
     logvar: torch.Tensor | None = None
-
-
-@dataclasses.dataclass
-class GaussianPrior:
-    """A stream's prior in its own local MODEL units, isotropic per group.
-
-    mean: (B, T, 8) local model-unit state (quaternion = rotation mean), or (B, K, T, 8)
-    one mean per particle (a ``pose`` prior centred on each particle's own pose);
-    pos_std: model units; rot_std: radians (body frame); grip_std: gripper units.
-    """
-
-    mean: torch.Tensor
-    pos_std: float
-    rot_std: float
-    grip_std: float
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.mean.dtype
-
-    def particle_means(self) -> torch.Tensor:
-        """(B, K', T, 8): K' = 1 (one mean for every particle) or K (one each)."""
-        return self.mean if self.mean.ndim == 4 else self.mean[:, None]
-
-    def sample(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
-        """(B, K, T, 8) local model-unit draws."""
-        m = self.particle_means()
-        eps = rng.randn(m.shape[0], K, m.shape[2], 7, generator=generator, dtype=self.mean.dtype)
-        return _draw(m, eps, self)
-
-
-@dataclasses.dataclass
-class MixturePrior:
-    """The ``mixture`` prior (``policy.priors``) in a stream's local MODEL units: M equally
-    likely Gaussian components that share one isotropic std per group.
-
-    means: (B, M, T, 8) component means, local model-unit states (quaternion = rotation
-    mean); pos_std: model units; rot_std: radians (body frame); grip_std: gripper units.
-    A draw picks one component per chunk, as ``policy.priors.sample_prior`` does, then
-    draws from that Gaussian.
-    """
-
-    means: torch.Tensor
-    pos_std: float
-    rot_std: float
-    grip_std: float
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.means.dtype
-
-    def pick(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
-        """(B, K, T, 8): the mean of one uniformly drawn component per (env, particle)."""
-        B, M = self.means.shape[:2]
-        if M == 1:  # no index draw: one component then draws exactly as GaussianPrior
-            return self.means[:, :1].expand(B, K, *self.means.shape[2:])
-        idx = rng.randint(M, (B, K), generator=generator)
-        return self.means[torch.arange(B)[:, None], idx]
-
-    def sample(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
-        """(B, K, T, 8) local model-unit draws: a component index, then its Gaussian noise."""
-        mean = self.pick(K, generator)
-        eps = rng.randn(*mean.shape[:-1], 7, generator=generator, dtype=mean.dtype)
-        return _draw(mean, eps, self)
-
-
-def _draw(mean: torch.Tensor, eps: torch.Tensor, prior) -> torch.Tensor:
-    """Isotropic draws around ``mean`` (B, K' in {1, K}, T, 8) from unit noise eps (B, K, T, 7)."""
-    B, K, T, _ = eps.shape
-    p, q, gr = split(mean)
-    pos = p + prior.pos_std * eps[..., :3]
-    quat = g.quat_mul(q.expand(B, K, T, 4), g.quat_exp(prior.rot_std * eps[..., 3:6]))
-    grip = gr + prior.grip_std * eps[..., 6:]
-    return join(pos, quat, grip)
 
 
 class FrameStream:
@@ -197,17 +125,13 @@ class FrameStream:
     and std (3,) [pos m, rot rad, gripper]."""
         if isinstance(self.prior, MixturePrior):
             raise TypeError(f"stream {self.name}: a mixture prior has no single mean; use prior_components_world")
-        return self.to_world(self.prior.particle_means()), self._prior_std()
+        return self.to_world(self.prior.particle_means()), self.prior.world_std(self.norm).to(self.prior.dtype)
 
     def prior_components_world(self) -> tuple[torch.Tensor, torch.Tensor]:
         """World images of the prior's components: means (B, 1, T, M, 8) (M = 1 for a
         Gaussian prior) and their shared std (3,) [pos m, rot rad, gripper]."""
-        local = self.prior.means if isinstance(self.prior, MixturePrior) else self.prior.mean[:, None]
-        return self.to_world(local).transpose(1, 2)[:, None], self._prior_std()
-
-    def _prior_std(self) -> torch.Tensor:
-        p = self.prior
-        return torch.tensor([p.pos_std * self.norm.alpha, p.rot_std, p.grip_std], dtype=p.dtype)
+        means = self.to_world(self.prior.components()).transpose(1, 2)[:, None]
+        return means, self.prior.world_std(self.norm).to(self.prior.dtype)
 
 
 def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_now: torch.Tensor, *,
@@ -240,12 +164,11 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
         center = model.norm.to_model("position", poses[..., :3])
         mean = join(center[:, :, None].expand(B, K, T, 3), poses[:, :, None, 3:].expand(B, K, T, 4),
                     grip_now.to(dt)[:, None, None, None].expand(B, K, T, 1))
-        prior = GaussianPrior(mean[:, 0] if particle_poses is None else mean, pc.pos_std / model.norm.alpha,
-                              pc.rot_std, pc.grip_std)
+        prior = GaussianPrior(mean[:, 0] if particle_poses is None else mean, *model_std(pc, model.norm))
     elif pc.kind == "standard":
         mean = torch.zeros(B, T, 8, dtype=dt)
         mean[..., 3] = 1.0
-        prior = GaussianPrior(mean, 1.0, pc.rot_std, 1.0)
+        prior = GaussianPrior(mean, *model_std(pc, model.norm))
     elif pc.kind == "mixture":
         prior = mixture_prior(model, B, dt)
     else:
@@ -271,7 +194,7 @@ def mixture_prior(model, B: int, dtype: torch.dtype) -> MixturePrior:
     T = model.cfg.horizon
     means = join(model.norm.to_model("position", local[:, :3]), local[:, 3:], torch.zeros(len(frames), 1, dtype=dtype))
     means = means[None, :, None].expand(B, len(frames), T, 8)
-    return MixturePrior(means, mix.pos_std / model.norm.alpha, model.cfg.prior.rot_std, 1.0)
+    return MixturePrior(means, *model_std(model.cfg.prior, model.norm, mix))
 
 
 class ModelField:

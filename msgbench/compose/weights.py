@@ -23,6 +23,7 @@ from collections.abc import Callable
 import torch
 
 from msgbench.compose import kernels
+from msgbench.geometry.mean import karcher_mean
 
 SCHEDULES: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "constant": lambda p: torch.full_like(p, 0.5),
@@ -39,7 +40,7 @@ def _unknown(kind: str, name: str, allowed) -> ValueError:
     return ValueError(f"unknown {kind} {name!r}; allowed: {', '.join(allowed)}")
 
 
-def expand_weights(w: torch.Tensor) -> torch.Tensor:
+def to_velocity_dims(w: torch.Tensor) -> torch.Tensor:
     """(..., F, G) with G in {1, 2, 6, 7} -> (..., F, 7) over [x, y, z, rx, ry, rz, gripper].
 
     G=2 is [position, rotation] (gripper follows position); G=6 gets the gripper from the
@@ -126,7 +127,7 @@ def particle_variance(endpoints: torch.Tensor, dims: int, particle_dim: int = 1)
     # flow step under particle weightings, hence the kernels.
     moved = q.movedim(particle_dim, -2)  # (B, T, F, K, 4)
     uniform = moved.new_full((*moved.shape[:-1], 3), 1.0 / moved.shape[-2])
-    mean_q = kernels.karcher_mean(moved, uniform).unsqueeze(particle_dim)  # (B, 1, T, F, 4)
+    mean_q = karcher_mean(moved, uniform, quat=kernels).unsqueeze(particle_dim)  # (B, 1, T, F, 4)
     rot = kernels.quat_log(kernels.quat_mul(kernels.quat_conj(mean_q), q))
     var_p = pos.var(dim=particle_dim, unbiased=False, keepdim=True)
     var_r = rot.var(dim=particle_dim, unbiased=False, keepdim=True)
@@ -193,7 +194,7 @@ class Weighting:
     def raw(self, inputs: WeightInputs, n_streams: int) -> torch.Tensor:
         """Weights (..., F, 7), normalised over streams unless ``normalise=False``."""
         if self.name == "fixed":
-            w = expand_weights(torch.as_tensor(self.fixed))
+            w = to_velocity_dims(torch.as_tensor(self.fixed))
             if w.shape[-2] != n_streams:
                 raise ValueError(f"fixed weights are for {w.shape[-2]} streams, got F={n_streams}")
             return normalise_over_streams(w) if self.normalise else w
@@ -201,7 +202,7 @@ class Weighting:
         if getattr(inputs, need) is None:
             raise ValueError(f"weighting {self.name!r} needs {need}, which the streams did not give")
         if need == "progress":
-            return expand_weights(schedule(self.name, inputs.progress.mean(-1), n_streams))
+            return to_velocity_dims(schedule(self.name, inputs.progress.mean(-1), n_streams))
         if need == "logvar":
             L = 6 if self.name.endswith("6d") else 2
             lv = inputs.logvar
@@ -212,9 +213,9 @@ class Weighting:
                 lv = grouped(lv)
             if lv.shape[-1] != L:
                 raise ValueError(f"weighting {self.name!r} needs {L}-dim logvar heads, got {lv.shape[-1]}")
-            return expand_weights(logvar_weights(lv, normalise=self.normalise))
+            return to_velocity_dims(logvar_weights(lv, normalise=self.normalise))
         dims = 6 if self.name.endswith("6d") else 2
-        return expand_weights(particle_weights(inputs.endpoints, dims, normalise=self.normalise))
+        return to_velocity_dims(particle_weights(inputs.endpoints, dims, normalise=self.normalise))
 
     def __call__(self, inputs: WeightInputs, n_streams: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (score weights, velocity weights), both (..., F, 7).

@@ -1,14 +1,21 @@
-"""Weighted means of poses with per-dimension weights (iterative tangent-space mean)."""
+"""Weighted means of poses with per-dimension weights (iterative tangent-space mean).
+
+:func:`karcher_mean` is the one Karcher iteration in msgbench: :func:`weighted_pose_mean`
+checks its inputs and calls it, and the composers call it with their fast quaternion
+kernels (``quat=msgbench.compose.kernels``).
+"""
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import torch
 
+from msgbench.geometry import quaternion
 from msgbench.geometry.pose import check_pose, make_pose
-from msgbench.geometry.quaternion import quat_conj, quat_exp, quat_log, quat_mul
 
 
-def expand_weights(weights: torch.Tensor, n_poses: int, batch_ndim: int) -> torch.Tensor:
+def to_pose_dims(weights: torch.Tensor, n_poses: int, batch_ndim: int) -> torch.Tensor:
     """Broadcast weights to per-dimension [x, y, z, rx, ry, rz].
 
     Args:
@@ -30,6 +37,36 @@ def expand_weights(weights: torch.Tensor, n_poses: int, batch_ndim: int) -> torc
     )
 
 
+def karcher_mean(q: torch.Tensor, w: torch.Tensor, *, iters: int = 20, tol: float = 1e-9,
+                 quat: ModuleType = quaternion) -> torch.Tensor:
+    """Per-axis weighted tangent (Karcher) mean of rotations, without input checks.
+
+    The mean is refined in the body frame of the running estimate, each tangent axis with
+    its own weights, starting from the sample of largest total weight. The shortest-arc
+    Log takes every sample on the estimate's hemisphere, so q and -q agree.
+
+    Args:
+        q: (..., N, 4) wxyz unit.
+        w: (..., N, 3) non-negative, summing to 1 over N per axis (broadcastable).
+        iters: maximum fixed-point iterations.
+        tol: stop when the largest update (radians) falls below this.
+        quat: the quaternion operations (``quat_mul``, ``quat_exp``, ``quat_log``,
+            ``quat_conj``, wxyz): ``geometry.quaternion`` or ``compose.kernels``.
+
+    Returns:
+        (..., 4) wxyz.
+    """
+    w = w.expand(*q.shape[:-1], 3)
+    lead = w.sum(-1).argmax(dim=-1, keepdim=True)  # (..., 1)
+    mean = torch.gather(q, -2, lead.unsqueeze(-1).expand(*lead.shape, 4)).squeeze(-2)
+    for _ in range(iters):
+        step = (w * quat.quat_log(quat.quat_mul(quat.quat_conj(mean).unsqueeze(-2), q))).sum(-2)
+        mean = quat.quat_mul(mean, quat.quat_exp(step))
+        if float(step.detach().abs().max()) < tol:
+            break
+    return mean
+
+
 def weighted_pose_mean(
     poses: torch.Tensor,
     weights: torch.Tensor,
@@ -39,10 +76,7 @@ def weighted_pose_mean(
 ) -> torch.Tensor:
     """Per-dimension weighted mean of poses on R^3 x S^3.
 
-    Positions are averaged per axis. Rotations use the iterative (Karcher) tangent
-    mean in the body frame of the running estimate, each tangent axis with its own
-    weights, starting from the sample of largest total rotation weight. Each sample
-    is taken on the estimate's hemisphere, so q and -q agree.
+    Positions are averaged per axis; rotations take :func:`karcher_mean`.
 
     Args:
         poses: (..., N, 7) wxyz.
@@ -60,25 +94,12 @@ def weighted_pose_mean(
     poses = check_pose(poses, "poses")
     if poses.ndim < 2:
         raise ValueError(f"poses must have shape (..., N, 7), got {tuple(poses.shape)}")
-    w = expand_weights(weights.to(poses.dtype), poses.shape[-2], poses.ndim - 2)
+    w = to_pose_dims(weights.to(poses.dtype), poses.shape[-2], poses.ndim - 2)
     if bool((w < 0).any()):
         raise ValueError("weights must be non-negative")
     total = w.sum(dim=-2, keepdim=True)
     if bool((total <= 0).any()):
         raise ValueError("every dimension needs a positive total weight over the N poses")
-    w = w / total
-    w = w.expand(*poses.shape[:-1], 6)
-
+    w = (w / total).expand(*poses.shape[:-1], 6)
     pos = (w[..., :3] * poses[..., :3]).sum(dim=-2)
-    wr = w[..., 3:]
-    q = poses[..., 3:]
-    lead = wr.sum(-1).argmax(dim=-1, keepdim=True)  # (..., 1)
-    mean = torch.gather(q, -2, lead.unsqueeze(-1).expand(*lead.shape, 4)).squeeze(-2)
-    for _ in range(iters):
-        # The shortest-arc Log aligns each sample to the estimate's hemisphere.
-        delta = quat_log(quat_mul(quat_conj(mean).unsqueeze(-2), q))
-        step = (wr * delta).sum(dim=-2)
-        mean = quat_mul(mean, quat_exp(step))
-        if float(step.detach().abs().max()) < tol:
-            break
-    return make_pose(pos, mean)
+    return make_pose(pos, karcher_mean(poses[..., 3:], w[..., 3:], iters=iters, tol=tol))

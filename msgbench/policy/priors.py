@@ -16,10 +16,12 @@ normalised positions); their scales are given in WORLD units and converted once.
 from __future__ import annotations
 
 import dataclasses
+from types import ModuleType
 
 import torch
 
 import msgbench.geometry as g
+from msgbench.geometry import quaternion
 from msgbench.policy import rng
 from msgbench.policy.flow import join
 from msgbench.policy.units import Normalizer
@@ -57,8 +59,34 @@ class MixtureData:
     pos_std: float
 
 
-def _rot_noise(shape, std: float, gen, dtype) -> torch.Tensor:
-    return g.quat_exp(std * rng.randn(*shape, 3, generator=gen, dtype=dtype))
+def perturb(mean: torch.Tensor, eps: torch.Tensor, pos_std: float, rot_std: float, grip_std: float, *,
+            quat: ModuleType = quaternion) -> torch.Tensor:
+    """Isotropic draws around flow states: THE prior draw of msgbench (training, single
+    streams and every composer draw through it).
+
+    Args:
+        mean: (..., 8) states [pos, quat wxyz, gripper], broadcastable against eps.
+        eps: (..., 7) unit normal noise [pos(3), body rotation(3), gripper(1)].
+        pos_std, rot_std, grip_std: stds in the units of ``mean`` (model units, radians).
+        quat: the quaternion operations (``geometry.quaternion``, or the composers' kernels).
+
+    Returns:
+        (..., 8): ``pos + s_p eps``, ``q Exp(s_r eps)`` (body frame), ``grip + s_g eps``.
+    """
+    q = quat.quat_mul(mean[..., 3:7].expand(*eps.shape[:-1], 4), quat.quat_exp(rot_std * eps[..., 3:6]))
+    return join(mean[..., :3] + pos_std * eps[..., :3], q, mean[..., 7:] + grip_std * eps[..., 6:])
+
+
+def model_std(cfg: PriorConfig, norm: Normalizer, mixture: MixtureData | None = None) -> tuple[float, float, float]:
+    """The prior's stds (position, rotation, gripper) in the stream's model units.
+
+    ``pose``: the configured world stds; ``standard``: N(0, I) positions and gripper;
+    ``mixture``: the demos' position spread (the gripper is N(0, 1) there too)."""
+    if cfg.kind == "standard":
+        return 1.0, cfg.rot_std, 1.0
+    world_pos, grip = (cfg.pos_std, cfg.grip_std) if cfg.kind == "pose" else (mixture.pos_std, 1.0)
+    pos = norm.to_model("std", torch.tensor([world_pos], dtype=torch.float64), linear=slice(0, 1))
+    return float(pos), cfg.rot_std, grip
 
 
 def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, grip_now: torch.Tensor,
@@ -73,25 +101,21 @@ def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, gri
         mixture: required for ``mixture``.
     """
     B, dt = ee_local.shape[0], ee_local.dtype
-    shape = (B, horizon)
-    noise = lambda *s: rng.randn(*s, generator=generator, dtype=dt)  # noqa: E731
-    if cfg.kind == "pose":
-        center = norm.to_model("position", ee_local[:, :3])[:, None]
-        pos = center + (cfg.pos_std / norm.alpha) * noise(*shape, 3)
-        quat = g.quat_mul(ee_local[:, None, 3:].expand(*shape, 4), _rot_noise(shape, cfg.rot_std, generator, dt))
-        grip = grip_now[:, None, None].to(dt) + cfg.grip_std * noise(*shape, 1)
-        return join(pos, quat, grip)
-    if cfg.kind == "standard":
-        ident = torch.tensor([1.0, 0, 0, 0], dtype=dt).expand(*shape, 4)
-        return join(noise(*shape, 3), g.quat_mul(ident, _rot_noise(shape, cfg.rot_std, generator, dt)),
-                    noise(*shape, 1))
-    if mixture is None:
+    if cfg.kind == "mixture" and mixture is None:
         raise ValueError("the mixture prior needs MixtureData from the demos")
-    idx = rng.randint(len(mixture.frames), (B,), generator=generator)
-    frame = mixture.frames[idx].to(dt)[:, None]  # (B, 1, 7)
-    c = mixture.center.to(dt)
-    world_pos = c[:3] + mixture.pos_std * noise(*shape, 3)
-    world_q = g.quat_mul(c[3:].expand(*shape, 4), _rot_noise(shape, cfg.rot_std, generator, dt))
-    local = g.to_local(g.make_pose(world_pos, world_q), frame)
-    grip = noise(*shape, 1)
-    return join(norm.to_model("position", local[..., :3]), local[..., 3:], grip)
+    shape = (B, horizon)
+    idx = rng.randint(len(mixture.frames), (B,), generator=generator) if cfg.kind == "mixture" else None
+    # three draws in this order (position, rotation, gripper): trained streams were seeded so
+    eps = torch.cat([rng.randn(*shape, n, generator=generator, dtype=dt) for n in (3, 3, 1)], dim=-1)
+    std = model_std(cfg, norm, mixture)
+    if cfg.kind == "pose":
+        center = norm.to_model("position", ee_local[:, :3])
+        mean = join(center, ee_local[:, 3:], grip_now[:, None].to(dt))[:, None]
+        return perturb(mean, eps, *std)
+    if cfg.kind == "standard":
+        mean = torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 0], dtype=dt)
+        return perturb(mean, eps, *std)
+    # mixture: a world draw around the demos' centre, read in a demo frame pose
+    world = perturb(torch.cat([mixture.center.to(dt), torch.zeros(1, dtype=dt)]), eps, mixture.pos_std, cfg.rot_std, 1.0)
+    local = g.to_local(world[..., :7], mixture.frames[idx].to(dt)[:, None])
+    return join(norm.to_model("position", local[..., :3]), local[..., 3:], world[..., 7:])

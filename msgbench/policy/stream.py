@@ -187,7 +187,3 @@ class StreamModel(nn.Module):
     def from_local_poses(self, poses: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
         """Local poses (B, T, 7) metres and gripper (B, T) -> model-unit state (B, T, 8)."""
         return join(self.norm.to_model("position", poses[..., :3]), poses[..., 3:], gripper[..., None])
-
-    def logvar_world_units(self, logvar: torch.Tensor) -> torch.Tensor:
-        """Logvar head (…, L) model units -> world units, still in the stream's frame."""
-        return self.norm.to_world("logvar", logvar, linear=slice(0, 3 if self.cfg.logvar_dims == 6 else 1))

@@ -1,0 +1,86 @@
+"""What the solvers ask of F streams: the backend protocol, and the part both backends share.
+
+The solvers (``solvers``) hold the composers' control flow; a backend answers for the F
+streams, in two dtypes: ``dtype``, the one the solver's loop runs in, and ``out``, the
+priors' dtype, in which z0, the final weights and the result are computed. Shapes: world
+states Z (B, K, T, F', 8) with F' in {1, F} (one shared state, or one per stream); model
+states (B, K, T, F, 8), stream f in its own frame and units; velocities (..., F, 7).
+
+- ``to_model(Z)`` / ``to_world(zm)``: states between world and each stream's model units;
+  a (B, K', T, F', 8) input (F' = 1: one state read by every stream) gives (..., F, 8).
+- ``velocity_to_world(v)``, ``logvar_to_world(lv)``: ``policy.units``' rules, then the
+  frame (``v_world = R_f (alpha v)``; 6D logvars ``diag(R Sigma R^T)``).
+- ``evaluate(zm, t, heads=, velocity=)``: the fields at model states, model units.
+- ``euler(z, v, dt)``: one Euler step on (R^3 x S^3 x R).
+- ``quat``: the quaternion operations (``quat_mul``, ``quat_exp``, ``quat_log``,
+  ``quat_conj``; wxyz), a module: ``msgbench.geometry.quaternion`` or ``kernels``.
+- ``fixed_left(q)``: ``p -> q * p`` for a q that stays fixed during a call.
+- ``source_noise(scale)``: ``eps -> scale * (R_0 eps_lin, eps_rot, eps_grip)``, unit noise
+  in stream 0's (the source's) frame, so the Langevin sampler stays equivariant.
+
+Implemented by ``reference.ReferenceBackend`` (per stream, through ``msgbench.geometry``)
+and ``fused.FusedBackend`` (batched frame maps, the loop in the fields' float32).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from types import ModuleType
+
+import torch
+
+from msgbench.compose.batched import evaluate_fields
+
+HEADS = ("progress", "logvar")
+
+
+class Backend:
+    """The shared part: the streams, the dtypes and the evaluation of the fields.
+
+    Args:
+        streams: F FrameStreams (``compose.streams``), stream 0 the source.
+        dtype: the solver loop's dtype.
+    """
+
+    quat: ModuleType
+
+    def __init__(self, streams, dtype: torch.dtype):
+        self.streams = list(streams)
+        self.F = len(self.streams)
+        self.dtype = dtype
+        self.out = self.streams[0].prior.dtype
+        self._times: dict[float, torch.Tensor] = {}
+
+    def time(self, t: float) -> torch.Tensor:
+        """Flow time t as a scalar tensor of the loop's dtype (made once per value)."""
+        if t not in self._times:
+            self._times[t] = torch.tensor(t, dtype=self.dtype)
+        return self._times[t]
+
+    def evaluate(self, zm: torch.Tensor, t: float, *, heads: tuple = HEADS, velocity: bool = True):
+        """The F fields at model states zm (B, K, T, F, 8), flow time t: velocity (B, K, T, F, 7)
+        (None unless ``velocity``), progress (B, K, T, F) and logvar (B, K, T, F, L), model
+        units, each None unless named in ``heads`` and given by every field."""
+        return evaluate_fields(self.streams, zm, self.time(t), heads=heads, velocity=velocity)
+
+    # ------------------------------------------------------------ given by each backend
+    def to_model(self, Z: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def to_world(self, zm: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def velocity_to_world(self, v: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def logvar_to_world(self, lv: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def euler(self, z: torch.Tensor, v: torch.Tensor, dt: float) -> torch.Tensor:
+        raise NotImplementedError
+
+    def fixed_left(self, q: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        raise NotImplementedError
+
+    def source_noise(self, scale: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        raise NotImplementedError
