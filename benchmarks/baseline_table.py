@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
 from msgbench.data.demos import get_demos
 from msgbench.data.skills import skill_timeouts
@@ -85,11 +86,12 @@ def main() -> None:
             if base.startswith("msg:"):
                 _, composer, weighting = base.split(":")
                 skills = [[stream(c) for c in skill] for skill in msg_streams(spec)]
-                extra = {}
+                particles, starts = None, None
                 if weighting.startswith("particle"):  # K particles from the demos' EE start poses
                     starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
-                    extra = {"particles": args.particles, "start_poses": starts}
-                policy = MSGPolicy(skills, composer, weighting, seed=args.seed, **extra)
+                    particles = args.particles
+                cfg = ComposeConfig(composer, weighting=weighting, particles=particles)
+                policy = MSGPolicy(skills, cfg, seed=args.seed, start_poses=starts)
             else:
                 policy = SingleStreamPolicy([stream(c) for c in baseline_streams(spec, base)], seed=args.seed)
             wins, t_eval = 0, time.perf_counter()

@@ -30,6 +30,7 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.compose.batched import EVAL_MODES, evaluate_fields
+from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
 from msgbench.compose.streams import from_stream_model
 from msgbench.data.dataset import StreamSamples
@@ -159,7 +160,8 @@ def main() -> None:
         impl = "reference" if tag else "fused"
 
         def msg(composer, weighting, impl=impl, **kw):
-            return policy_case(MSGPolicy([streams], composer, weighting, steps=steps, impl=impl, **kw))
+            cfg = ComposeConfig(composer, weighting=weighting, steps=steps, **kw)
+            return policy_case(MSGPolicy([streams], cfg, impl=impl))
 
         cases.update({
             f"ensemble{tag}_ms": msg("ensemble", "exponential"),

@@ -94,6 +94,7 @@ def chunk_ms(composers: list[str], repeats: int) -> dict[str, float]:
     from inference import toy_samples  # the composer benchmark's untrained streams
 
     import msgbench.geometry as g
+    from msgbench.compose.config import ComposeConfig
     from msgbench.compose.policy import MSGPolicy
     from msgbench.policy.stream import StreamConfig
     from msgbench.policy.train import build_stream
@@ -108,7 +109,7 @@ def chunk_ms(composers: list[str], repeats: int) -> dict[str, float]:
     grip, skill = torch.ones(1, dtype=dt), torch.zeros(1, dtype=torch.long)
     out = {}
     for name in composers:
-        policy = MSGPolicy([streams], name, "exponential", steps=10)
+        policy = MSGPolicy([streams], ComposeConfig(name, weighting="exponential", steps=10))
         policy.predict(ee, frames, grip, skill=skill)
         times = []
         for _ in range(repeats):

@@ -22,7 +22,7 @@ methods:
   - grid:
       composer: [flow, mcmc]
       weighting: [constant, threshold, linear, exponential, logvar_6d, logvar_2d]
-    conditioning: false           # w/o conditioning
+    condition: false              # w/o conditioning
   - grid:
       weighting: [constant, threshold, linear, exponential, logvar_6d, logvar_2d]
     composer: flow

@@ -7,6 +7,7 @@ one batch of 4 and as 4 batches of 1 give the same successes, steps and executed
 import pytest
 import torch
 
+from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
 from msgbench.run.stages import EVAL_DTYPE
 from msgbench.policy.baselines import baseline_streams, msg_streams
@@ -50,9 +51,10 @@ def _policies(skills, pick_demos):
     object_frame = [next(s for s in skill if s.frame == f) for skill, f in zip(skills, targets)]
     return {
         "object_frame": SingleStreamPolicy(object_frame, seed=3),
-        "msg_ensemble": MSGPolicy(skills, "ensemble", "exponential", seed=3),
-        "msg_mcmc": MSGPolicy(skills, "mcmc", "logvar_2d", mcmc_steps=2, seed=3),
-        "particle_2d": MSGPolicy(skills, "flow", "particle_2d", particles=4, start_poses=starts, seed=3),
+        "msg_ensemble": MSGPolicy(skills, ComposeConfig("ensemble", weighting="exponential"), seed=3),
+        "msg_mcmc": MSGPolicy(skills, ComposeConfig("mcmc", weighting="logvar_2d", mcmc_steps=2), seed=3),
+        "particle_2d": MSGPolicy(skills, ComposeConfig("flow", weighting="particle_2d", particles=4),
+                                 start_poses=starts, seed=3),
         "replay": DemoReplayPolicy(pick_demos.demos[0]),
     }
 

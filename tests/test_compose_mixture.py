@@ -308,18 +308,20 @@ def test_msg_policy_of_trained_mixture_streams(pick_demos, demo_cache):
     ee = torch.as_tensor(demo.ee_pose[:1], dtype=D)
     frames = {"EE": ee.clone(), **{n: torch.as_tensor(p[:1], dtype=D) for n, p in demo.frames.items()}}
     grip = torch.ones(1, dtype=D)
-    kw = {"steps": 4, "mcmc_steps": 2, "seed": 3}
+    kw = {"steps": 4, "mcmc_steps": 2}
     for composer in COMPOSERS:
         for k in (0, 1):
             for matched in (True, False):
-                fused = MSGPolicy(skills, composer, "logvar_2d", sample_matching=matched, **kw)
+                cfg = ComposeConfig(composer, weighting="logvar_2d", sample_matching=matched, **kw)
+                fused = MSGPolicy(skills, cfg, seed=3)
                 a = fused.predict(ee, frames, grip, skill=torch.tensor([k]))
                 assert a.poses.shape == (1, 16, 7) and bool(torch.isfinite(a.poses).all())
                 assert torch.allclose(a.poses[..., 3:].norm(dim=-1), torch.ones(1, 16, dtype=D), atol=1e-6)
-                ref = MSGPolicy(skills, composer, "logvar_2d", sample_matching=matched, impl="reference", **kw)
+                ref = MSGPolicy(skills, cfg, seed=3, impl="reference")
                 b = ref.predict(ee, frames, grip, skill=torch.tensor([k]))
                 assert torch.allclose(a.poses[..., :3], b.poses[..., :3], atol=1e-5), (a.poses - b.poses).abs().max()
                 assert float(g.quat_angle(a.poses[..., 3:], b.poses[..., 3:]).max()) < 1e-5
     # the chunk starts near the EE (the mixture's world image is around the demos' EE poses)
-    flow = MSGPolicy(skills, "flow", "logvar_2d", **kw).predict(ee, frames, grip, skill=torch.tensor([0]))
+    flow = MSGPolicy(skills, ComposeConfig("flow", weighting="logvar_2d", **kw), seed=3).predict(
+        ee, frames, grip, skill=torch.tensor([0]))
     assert float((flow.poses[0, 0, :3] - ee[0, :3]).norm()) < 0.2

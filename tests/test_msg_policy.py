@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import msgbench.geometry as g
+from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
 from msgbench.policy.network import NetConfig
 from msgbench.policy.priors import PriorConfig
@@ -31,10 +32,11 @@ def _frames():
 def test_every_composer_predicts_a_valid_chunk_from_the_same_streams():
     skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)], [_stream("cube", 1, seed=2), _stream("goal", 1, seed=3)]]
     ee, frames = _frames()
-    base = MSGPolicy(skills, "ensemble", "exponential")
+    base = MSGPolicy(skills, ComposeConfig("ensemble", weighting="exponential"))
     for composer, weighting in [("ensemble", "exponential"), ("flow", "linear"), ("mcmc", "logvar_2d"),
                                 ("flow", "particle_2d"), ("mcmc_matched_steps", "constant")]:
-        policy = base.with_composition(composer, weighting, particles=4 if "particle" in weighting else 1)
+        policy = base.with_composition(composer=composer, weighting=weighting,
+                                       particles=4 if "particle" in weighting else 1)
         assert all(a is b for sa, sb in zip(policy.skills, skills) for a, b in zip(sa, sb))  # no retraining
         for k in (0, 1):
             chunk = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
@@ -42,22 +44,22 @@ def test_every_composer_predicts_a_valid_chunk_from_the_same_streams():
             assert torch.allclose(chunk.poses[..., 3:].norm(dim=-1), torch.ones(1, 16, dtype=DT), atol=1e-6)
             assert set(chunk.gripper.unique().tolist()) <= {-1.0, 1.0}
             d = chunk.diagnostics
-            assert d["weights"].shape == (1, 2, 7) and d["stream_samples"].shape == (1, 2, 16, 7)
-            w = d["weights_chunk"]
+            assert d.weights.shape == (1, 2, 7) and d.stream_samples.shape == (1, 2, 16, 7)
+            w = d.weights_chunk
             assert torch.allclose(w.sum(1), torch.ones_like(w.sum(1)), atol=1e-6)  # normalised per dim
             if policy.cfg.particles > 1:
-                assert d["particles"].shape == (1, 2, 4, 16, 7)
+                assert d.particles.shape == (1, 2, 4, 16, 7)
 
 
 def test_reset_makes_predictions_reproducible_and_composer_changes_the_output():
     skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
     ee, frames = _frames()
-    policy = MSGPolicy(skills, "flow", "exponential", seed=3)
+    policy = MSGPolicy(skills, ComposeConfig("flow", weighting="exponential"), seed=3)
     a = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
     policy.reset()
     b = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
     assert torch.equal(a, b)
-    c = policy.with_composition("ensemble").predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
+    c = policy.with_composition(composer="ensemble").predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0])).poses
     assert not torch.allclose(a, c)
 
 
@@ -68,9 +70,9 @@ def test_streams_from_other_skills_or_priors_are_rejected():
     with pytest.raises(ValueError, match="different priors or prior scales"):
         MSGPolicy([[_stream("EE", 0), _stream("cube", 0, cfg=other)]])
     with pytest.raises(ValueError, match="unknown composer"):
-        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], composer="product")
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], ComposeConfig(composer="product"))
     with pytest.raises(ValueError, match="unknown"):
-        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], weighting="cosine")
+        MSGPolicy([[_stream("EE", 0), _stream("cube", 0)]], ComposeConfig(weighting="cosine"))
 
 
 def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode():
@@ -78,9 +80,10 @@ def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode()
     ee, frames = _frames()
     starts = g.make_pose(torch.randn(5, 3, dtype=DT, generator=torch.Generator().manual_seed(0)) * 0.05
                          + torch.tensor([0.0, 0.0, 0.3], dtype=DT), ee[:, 3:].expand(5, 4))
-    policy = MSGPolicy(skills, "flow", "particle_2d", particles=6, start_poses=starts, seed=1)
+    particles = ComposeConfig("flow", weighting="particle_2d", particles=6)
+    policy = MSGPolicy(skills, particles, start_poses=starts, seed=1)
     first = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
-    parts = first.diagnostics["composed_particles"]  # (B, K, T, 7) composed world chunks
+    parts = first.diagnostics.composed_particles  # (B, K, T, 7) composed world chunks
     assert parts.shape == (1, 6, 16, 7)
     carried = policy.virtual.clone()
     assert torch.allclose(carried[:, 1:], parts[:, 1:, 8])  # element T_a of each particle's chunk
@@ -92,9 +95,9 @@ def test_particle_virtual_poses_are_carried_across_calls_and_reset_per_episode()
     assert policy.virtual is None
     again = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
     assert torch.equal(again.poses, first.poses)  # a new episode redraws the same population
-    no_starts = MSGPolicy(skills, "flow", "particle_2d", particles=6, seed=1)
+    no_starts = MSGPolicy(skills, particles, seed=1)
     other = no_starts.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
-    assert not torch.allclose(other.diagnostics["composed_particles"][:, 1:], parts[:, 1:])  # starts matter
+    assert not torch.allclose(other.diagnostics.composed_particles[:, 1:], parts[:, 1:])  # starts matter
 
 
 def test_policy_bundle_round_trip_is_bit_identical(tmp_path):
@@ -104,7 +107,8 @@ def test_policy_bundle_round_trip_is_bit_identical(tmp_path):
     skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)], [_stream("cube", 1, seed=2)]]
     ee, frames = _frames()
     starts = ee.expand(3, 7).clone()
-    policy = MSGPolicy(skills, "mcmc", "logvar_2d", particles=3, start_poses=starts, seed=4, mcmc_steps=2)
+    policy = MSGPolicy(skills, ComposeConfig("mcmc", weighting="logvar_2d", particles=3, mcmc_steps=2),
+                       start_poses=starts, seed=4)
     back = load_policy(save_policy(policy, tmp_path / "bundle"))
     assert back.cfg == policy.cfg and back.weighting.name == "logvar_2d"
     for k in (0, 1):
@@ -146,15 +150,15 @@ def test_batched_particle_evaluation_matches_a_loop(kind):
 
 @pytest.mark.parametrize("composer,weighting,particles", [
     ("ensemble", "exponential", 1), ("flow", "logvar_6d", 1), ("mcmc", "linear", 1), ("flow", "particle_2d", 4)])
-def test_fused_path_matches_the_reference_on_trained_streams(composer, weighting, particles):
-    # The fused loop runs in the networks' float32, the reference in float64 around them:
+def test_backends_agree_on_trained_streams(composer, weighting, particles):
+    # The fused backend runs its loop in the networks' float32, the reference in float64 around them:
     # they agree to float32 rounding (1e-5 m, 1e-5 rad) and differ for another seed.
     skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)]]
     ee, frames = _frames()
     starts = ee.expand(3, 7).clone()
-    kw = {"particles": particles, "start_poses": starts, "steps": 4, "mcmc_steps": 2, "seed": 5}
-    fused = MSGPolicy(skills, composer, weighting, **kw)
-    ref = MSGPolicy(skills, composer, weighting, impl="reference", **kw)
+    cfg = ComposeConfig(composer, weighting=weighting, particles=particles, steps=4, mcmc_steps=2)
+    fused = MSGPolicy(skills, cfg, start_poses=starts, seed=5)
+    ref = MSGPolicy(skills, cfg, start_poses=starts, seed=5, impl="reference")
     for _ in range(2):  # the second call conditions the particles on carried virtual poses
         a = fused.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
         b = ref.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
@@ -162,9 +166,9 @@ def test_fused_path_matches_the_reference_on_trained_streams(composer, weighting
         assert torch.allclose(a.poses[..., :3], b.poses[..., :3], atol=1e-5), (a.poses - b.poses).abs().max()
         assert float(g.quat_angle(a.poses[..., 3:], b.poses[..., 3:]).max()) < 1e-5
         assert torch.allclose(a.progress, b.progress, atol=1e-5)
-        assert torch.allclose(a.diagnostics["weights_chunk"], b.diagnostics["weights_chunk"], atol=1e-5)
-        assert torch.allclose(a.diagnostics["stream_samples"], b.diagnostics["stream_samples"], atol=1e-5)
-    other = MSGPolicy(skills, composer, weighting, **{**kw, "seed": 6}).predict(
+        assert torch.allclose(a.diagnostics.weights_chunk, b.diagnostics.weights_chunk, atol=1e-5)
+        assert torch.allclose(a.diagnostics.stream_samples, b.diagnostics.stream_samples, atol=1e-5)
+    other = MSGPolicy(skills, cfg, start_poses=starts, seed=6).predict(
         ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]))
     assert (other.poses[..., :3] - b.poses[..., :3]).abs().max() > 1e-3
 
@@ -245,7 +249,8 @@ def test_the_particle_policy_composes_streams_with_per_particle_priors():
     grip = torch.ones(1, dtype=DT)
     starts = g.make_pose(ee[:, :3] + torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0], [0.0, 0.0, 0.1]], dtype=DT),
                          ee[:, 3:].expand(3, 4))
-    policy = MSGPolicy(skills, "ensemble", "particle_2d", particles=4, start_poses=starts, seed=0)
+    policy = MSGPolicy(skills, ComposeConfig("ensemble", weighting="particle_2d", particles=4), start_poses=starts,
+                       seed=0)
     policy.reset()
     chunk = policy.predict(ee, frames, grip, skill=torch.tensor([0]))
     policy.reset()

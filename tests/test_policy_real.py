@@ -69,7 +69,7 @@ def test_single_stream_policy_drives_the_rollout(object_streams):
     assert ep.steps == 48 and len(ep.calls) == 6
     moved = float((ep.trajectory[-1, :3] - ep.trajectory[0, :3]).norm())
     assert moved > 0.05  # the policy's chunks were executed: the TCP travelled towards the cube
-    samples = ep.diagnostics[0]["stream_samples"]
+    samples = ep.diagnostics[0].stream_samples
     assert samples.shape == (1, 1, 16, 7)
     assert torch.isfinite(samples).all()
     assert torch.allclose(samples[..., 3:].norm(dim=-1), torch.ones(1, 1, 16, dtype=samples.dtype), atol=1e-6)

@@ -176,7 +176,7 @@ def test_extends_cycle_is_an_error(tmp_path):
 
 def test_shipped_suites_expand_to_the_paper_tables():
     ablation = make_plan(load_suite("suites/ablation.yaml"))
-    grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.conditioning
+    grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.condition
             and m.sample_matching and m.composer in ("ensemble", "flow", "mcmc")]
     assert len(grid) == 24  # Tab. II: 3 composers x 8 weightings
     assert len(ablation.suite.methods) == 66 and len(ablation.cells) == 5 * 3 * 66
@@ -217,7 +217,7 @@ def test_cell_keys_are_stable_and_sensitive_to_exactly_their_options(tmp_path):
     # episodes, split, seeds, demo count and composition options each change the cell
     for change in ("eval: {episodes: 9}\n", "eval: {split: val}\n", "seeds: [3]\n"):
         assert {c.key for c in _one(base + change, tmp_path)}.isdisjoint({c.key for c in a}), change
-    odes = _one(base.replace("name: mine", "name: mine, ode_steps: 5"), tmp_path)
+    odes = _one(base.replace("name: mine", "name: mine, steps: 5"), tmp_path)
     assert odes[2].key != a[2].key and odes[0].key == a[0].key
 
 
@@ -226,7 +226,7 @@ def test_stream_keys_change_with_training_options_only(tmp_path):
         return {j.id: j for j in make_plan(load_suite(write(tmp_path, text))).stream_jobs.values()}
 
     base = streams(GOOD)
-    composition = streams(GOOD + "  - {composer: mcmc, weighting: particle_2d, particles: 4, ode_steps: 3}\n")
+    composition = streams(GOOD + "  - {composer: mcmc, weighting: particle_2d, particles: 4, steps: 3}\n")
     assert set(composition) == set(base)  # composition options train nothing new
     for change in ("train: {steps: 10}\n", "demos: [6]\n", "seeds: [1]\n", "model: {horizon: 8}\n"):
         assert set(streams(GOOD.replace("demos: [5]\n", "") + ("" if "demos" in change else "demos: [5]\n")

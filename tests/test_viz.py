@@ -24,6 +24,7 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
     recorded into one cell folder, an object-frame single-stream policy recorded apart, and
     a short episode with the default (non-recording) config. Streams: tiny MLPs, 200 steps
     on 3 demos."""
+    from msgbench.compose.config import ComposeConfig
     from msgbench.compose.policy import MSGPolicy
     from msgbench.policy.baselines import msg_streams
     from msgbench.policy.network import NetConfig
@@ -53,12 +54,12 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
         start_cube = spec.frames["cube"](env)[0].clone()
         out = {}
         for weighting, k in (("particle_2d", PARTICLES), ("logvar_2d", 1)):
-            policy = MSGPolicy(skills, "flow", weighting, particles=k, start_poses=starts, seed=0)
+            policy = MSGPolicy(skills, ComposeConfig("flow", weighting=weighting, particles=k), start_poses=starts, seed=0)
             ep = run_episode(spec, env, policy, SEED, rollout)
             path = record_episode(ep, spec, cell / weighting / f"ep_{SEED}.rrd",
                                   meta={"composer": "flow", "weighting": weighting})
             out[weighting] = (ep, path)
-        plain = run_episode(spec, env, MSGPolicy(skills, "flow", "exponential"), SEED, RolloutConfig(max_steps=8))
+        plain = run_episode(spec, env, MSGPolicy(skills, ComposeConfig("flow", weighting="exponential")), SEED, RolloutConfig(max_steps=8))
         single = run_episode(spec, env, SingleStreamPolicy([s[1] for s in skills]), SEED, rollout)  # object frame
         single_path = record_episode(single, spec, tmp_path_factory.mktemp("single") / "ep.rrd",
                                      stream_labels=[["cube"], ["goal"]])
@@ -149,7 +150,7 @@ def test_recording_reads_back_with_every_entity_timeline_and_normalised_weights(
     assert data["/weights/position/grasp/EE"]["progress"][1] == round(1000 * prog)
     first_carry = int(np.searchsorted(calls, SWITCH_AT))
     assert data["/weights/position/carry/cube"]["progress"][0] >= 1000
-    assert np.allclose(trace.weights[first_carry], ep.diagnostics[first_carry]["weights_chunk"][0, :, 7].numpy())
+    assert np.allclose(trace.weights[first_carry], ep.diagnostics[first_carry].weights_chunk[0, :, 7].numpy())
 
     # a single-stream policy: one stream per skill, weight 1, its sample is the executed chunk
     single = _read_rrd(recorded["single"])

@@ -52,14 +52,15 @@ from msgbench.policy import rng
 IMPLS = ("fused", "reference")
 
 
-def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, *,
+def compose(streams, weighting=None, cfg: ComposeConfig | None = None, *,
             generator: rng.Generator = None, impl: str = "fused", **overrides) -> ComposeResult:
     """Compose F >= 2 streams into one world-frame sample.
 
     Args:
         streams: F >= 2 FrameStreams, stream 0 the source.
         weighting: a weighting name (``weights.WEIGHTINGS``), a ``Weighting``, or fixed
-            weights (F,) / (..., F, G), G in {1, 2, 6, 7}.
+            weights (F,) / (..., F, G), G in {1, 2, 6, 7}; None: ``cfg.weighting``. A name
+            or fixed weights are normalised as ``cfg.normalise_weights`` says.
         cfg: a ComposeConfig; keyword overrides replace its fields.
         generator: seeds every draw (prior noise, Langevin noise): a torch.Generator, or
             ``rng.EpisodeGenerators`` with one generator per env row (batch-independent draws).
@@ -70,7 +71,7 @@ def compose(streams, weighting="exponential", cfg: ComposeConfig | None = None, 
         ComposeResult; ``state`` is (B, K, T, 8) in world.
     """
     cfg = dataclasses.replace(cfg or ComposeConfig(), **overrides)
-    weighting = make_weighting(weighting)
+    weighting = make_weighting(cfg.weighting if weighting is None else weighting, normalise=cfg.normalise_weights)
     streams = list(streams)
     F = len(streams)
     if F < 2:

@@ -1,4 +1,9 @@
-"""What to compose and what comes back: :class:`ComposeConfig` and :class:`ComposeResult`."""
+"""What to compose and what comes back: :class:`ComposeConfig` and :class:`ComposeResult`.
+
+ComposeConfig is THE place of every composition option's default: a suite's method builds
+one (``suite.schema.Method.compose_config``), MSGPolicy takes it as one object, and the
+composers read it.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,11 @@ import dataclasses
 
 import torch
 
+from msgbench.compose.weights import WEIGHTINGS
+from msgbench.policy.flow import STEPS
+
 COMPOSERS = ("ensemble", "flow", "mcmc", "mcmc_matched_steps")
+DEFAULT_PARTICLES = 16  # K under a particle weighting that does not say (DESIGN.md, "Weightings")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -15,8 +24,12 @@ class ComposeConfig:
 
     Attributes:
         composer: one of :data:`COMPOSERS`.
+        weighting: one of ``weights.WEIGHTINGS`` (``compose()`` also takes a Weighting or
+            fixed weights in its own argument, which then wins).
+        normalise_weights: False gives the plain score sum (the true product) under MCMC.
         steps: Euler steps of the flow (N).
-        particles: K samples per call, batched in every stream evaluation.
+        particles: K samples per call, batched in every stream evaluation; None:
+            :data:`DEFAULT_PARTICLES` under a particle weighting, else 1.
         sample_matching: one world z0 mapped into every frame (True), or independent
             prior noise per stream (False).
         mcmc_steps: M corrector steps per flow time (mcmc, mcmc_matched_steps).
@@ -28,8 +41,10 @@ class ComposeConfig:
     """
 
     composer: str = "flow"
-    steps: int = 10
-    particles: int = 1
+    weighting: str = "exponential"
+    normalise_weights: bool = True
+    steps: int = STEPS
+    particles: int | None = None
     sample_matching: bool = True
     mcmc_steps: int = 3
     eta: float = 0.01
@@ -40,10 +55,17 @@ class ComposeConfig:
     def __post_init__(self) -> None:
         if self.composer not in COMPOSERS:
             raise ValueError(f"unknown composer {self.composer!r}; allowed: {', '.join(COMPOSERS)}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"unknown weighting {self.weighting!r}; allowed: {', '.join(WEIGHTINGS)}")
+        particle = self.weighting.startswith("particle")
+        if self.particles is None:
+            object.__setattr__(self, "particles", DEFAULT_PARTICLES if particle else 1)
         if not isinstance(self.steps, int) or self.steps < 1:
             raise ValueError(f"steps must be a positive int, got {self.steps!r}")
         if not isinstance(self.particles, int) or self.particles < 1:
             raise ValueError(f"particles must be a positive int, got {self.particles!r}")
+        if particle and self.particles < 2:
+            raise ValueError(f"weighting {self.weighting} needs particles >= 2, got {self.particles}")
         if not isinstance(self.mcmc_steps, int) or self.mcmc_steps < 0:
             raise ValueError(f"mcmc_steps must be an int >= 0, got {self.mcmc_steps!r}")
         if not self.eta > 0:

@@ -43,13 +43,25 @@ def _block(*blocks: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _unit_factors(streams) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each stream's unit rules as numbers, from ``policy.units`` itself: the scale of a
+    velocity (alpha, which also scales positions), the model-unit origin in the frame
+    (shift) and the logvar offset (2 log alpha); (F,), (F, 3) and (F,), float64."""
+    d = torch.float64
+    one, zero = torch.ones(1, dtype=d), torch.zeros(1, dtype=d)
+    alpha = torch.cat([s.norm.to_world("velocity", one, linear=slice(0, 1)) for s in streams])
+    shift = torch.stack([s.norm.to_world("position", torch.zeros(3, dtype=d)) for s in streams])
+    log_a2 = torch.cat([s.norm.to_world("logvar", zero, linear=slice(0, 1)) for s in streams])
+    return alpha, shift, log_a2
+
+
 class FrameMaps:
     """The F streams' world <-> model maps, built once per call in float64.
 
     ``get`` hands them out transposed for row vectors, shaped (B, 1, 1, F, n, n) so that
     they broadcast over states (B, K, T, F', n) as ``z @ A + c``, in the dtype asked for.
-    The unit rules are ``policy.units``' (velocity x alpha, logvar + 2 log alpha), folded
-    into the matrices; the tests hold this backend equal to the reference, which calls units.
+    The unit rules are ``policy.units``', read off its conversions (:func:`_unit_factors`)
+    and folded into the matrices; the tests hold this backend equal to the reference.
     """
 
     def __init__(self, streams: list[FrameStream]):
@@ -57,8 +69,9 @@ class FrameMaps:
         frames = torch.stack([s.frame.to(d) for s in streams], dim=1)  # (B, F, 7)
         B, F = frames.shape[:2]
         R = g.quat_to_matrix(frames[..., 3:])  # (B, F, 3, 3)
-        alpha = torch.tensor([s.norm.alpha for s in streams], dtype=d)[None, :, None, None]
-        shift = torch.tensor([s.norm.shift for s in streams], dtype=d)[None]  # (1, F, 3)
+        alpha, shift, log_a2 = _unit_factors(streams)
+        alpha = alpha[None, :, None, None]
+        shift = shift[None]  # (1, F, 3)
         one = torch.ones(B, F, 1, 1, dtype=d)
         eye3 = torch.eye(3, dtype=d).expand(B, F, 3, 3)
         L = k.left_matrix(frames[..., 3:])  # q_f * .
@@ -76,7 +89,7 @@ class FrameMaps:
             "rot2": R.square(),  # diag(R S R^T) = (R o R) diag(S)
             "src": _block(R[:, :1], torch.eye(4, dtype=d).expand(B, 1, 4, 4)),  # source frame, noise
         }
-        self.log_a2 = (2 * alpha.log()).reshape(F)
+        self.log_a2 = log_a2
         self._cast: dict = {}
 
     def get(self, name: str, dtype: torch.dtype) -> torch.Tensor:

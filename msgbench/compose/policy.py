@@ -12,12 +12,12 @@ import torch
 
 import msgbench.geometry as g
 from msgbench.compose import kernels
-from msgbench.compose.composers import ComposeConfig, compose
+from msgbench.compose.composers import ComposeConfig, ComposeResult, compose
 from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
 from msgbench.data.dataset import resolve_frame
 from msgbench.policy import rng
-from msgbench.policy.api import Chunk, episode_rows
+from msgbench.policy.api import EXEC_HORIZON, Chunk, Diagnostics, episode_rows
 from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs
 from msgbench.policy.stream import StreamModel
 
@@ -54,19 +54,17 @@ class MSGPolicy:
 
     Args:
         skills: per skill, its streams in the skill's frame order (source first).
-        composer: ensemble | flow | mcmc | mcmc_matched_steps.
-        weighting: a schedule, logvar_6d/2d, particle_6d/2d, or fixed weights.
-        config: further ComposeConfig fields (steps, particles, mcmc_steps, eta, ...).
-        normalise_weights: False gives the plain score sum (the true product) under MCMC.
+        config: how to compose (composer, weighting, steps, particles, ...): one
+            ComposeConfig, as a suite's method builds it (``Method.compose_config``).
+        exec_horizon: T_a; each particle's virtual pose for the next call is its own
+            composed chunk's element at index T_a.
         seed: seeds every draw at each reset, so episodes are reproducible; with
             ``reset(seeds)`` each episode draws from its own generator (``policy.rng``), so
             its result does not depend on its batch.
         start_poses: (N, 7) world EE start poses of the training demos, from which the
             particle population's virtual poses are drawn at each reset (K > 1).
-        exec_horizon: T_a; each particle's virtual pose for the next call is its own
-            composed chunk's element at index T_a.
-        impl: the composer implementation, "fused" or "reference" (``composers.IMPLS``);
-            the same maths, for measuring one against the other.
+        impl: the composer backend, "fused" or "reference" (``composers.IMPLS``); the
+            same maths, for measuring one against the other.
 
     A skill with one stream passes it straight through. The executed chunk is the lead
     particle's (particle 0), conditioned on the true EE pose; with K > 1 the others are
@@ -74,33 +72,28 @@ class MSGPolicy:
     re-drawn only at reset (a new episode).
     """
 
-    def __init__(self, skills: list[list[StreamModel]], composer: str = "ensemble",
-                 weighting: str = "exponential", *, steps: int = 10, normalise_weights: bool = True,
-                 seed: int = 0, start_poses: torch.Tensor | None = None, exec_horizon: int = 8,
-                 impl: str = "fused", **config):
+    def __init__(self, skills: list[list[StreamModel]], config: ComposeConfig | None = None, *,
+                 exec_horizon: int = EXEC_HORIZON, seed: int = 0, start_poses: torch.Tensor | None = None,
+                 impl: str = "fused"):
         for k, streams in enumerate(skills):
             check_skill_streams(k, streams)
         self.skills = skills
-        self.cfg = ComposeConfig(composer=composer, steps=steps, **config)
-        self.weighting = make_weighting(weighting, normalise=normalise_weights)
+        self.cfg = config or ComposeConfig()
+        self.weighting = make_weighting(self.cfg.weighting, normalise=self.cfg.normalise_weights)
         self.seed, self.impl = seed, impl
         self.start_poses, self.exec_horizon = start_poses, exec_horizon
         self.virtual: torch.Tensor | None = None  # (N, K, 7) world virtual EE poses per episode
         self.virtual_ready: torch.Tensor | None = None  # (N,) drawn yet this episode
         self.episodes: int | None = None  # N, from reset(seeds); None: the first call's batch
         self.generator: rng.Generator = None
-        self._single = [SingleStreamPolicy([s[0]], steps=steps) if len(s) == 1 else None for s in skills]
+        self._single = [SingleStreamPolicy([s[0]], steps=self.cfg.steps) if len(s) == 1 else None for s in skills]
         self.reset()
 
-    def with_composition(self, composer: str | None = None, weighting: str | None = None, **config) -> MSGPolicy:
-        """The same trained streams under another composer or weighting: no retraining."""
-        cfg = dataclasses.asdict(self.cfg)
-        cfg.update(config)
-        cfg["composer"] = composer or cfg["composer"]
-        steps = cfg.pop("steps")
-        return MSGPolicy(self.skills, cfg.pop("composer"), weighting or self.weighting,
-                         steps=steps, normalise_weights=self.weighting.normalise, seed=self.seed,
-                         start_poses=self.start_poses, exec_horizon=self.exec_horizon, impl=self.impl, **cfg)
+    def with_composition(self, **changes) -> MSGPolicy:
+        """The same trained streams under another composition (``ComposeConfig`` fields
+        replaced): no retraining."""
+        return MSGPolicy(self.skills, dataclasses.replace(self.cfg, **changes), exec_horizon=self.exec_horizon,
+                         seed=self.seed, start_poses=self.start_poses, impl=self.impl)
 
     def reset(self, seeds=None) -> None:
         self.generator = rng.for_episodes(self.seed, seeds)
@@ -116,7 +109,7 @@ class MSGPolicy:
         envs = episode_rows(envs, B)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
-        diag: dict = {}
+        diag: Diagnostics | None = None
         for k in torch.unique(skill).tolist():
             k = min(k, len(self.skills) - 1)
             rows = (skill.clamp(max=len(self.skills) - 1) == k).nonzero().flatten()
@@ -148,36 +141,21 @@ class MSGPolicy:
             poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
             grip[rows] = binary_gripper(lead[..., 7])
             prog[rows] = out.progress[:, 0] if out.progress is not None else 0.0
-            diag = self._diagnostics(out, B, rows, diag)
+            new = self._diagnostics(out)
+            diag = new if len(rows) == B else new.scatter(rows, B, diag)
         return Chunk(poses=poses, gripper=grip, progress=prog, diagnostics=diag)
 
-    def _diagnostics(self, out, B: int, rows: torch.Tensor, diag: dict) -> dict:
-        """DESIGN.md's layout: weights (B, F, 7) at the last executed element of the lead
-        particle, over [x, y, z, rx, ry, rz, gripper]; each stream's own world sample
-        (B, F, T_p, 7); particles (B, F, K, T_p, 7) per stream when K > 1; and the full
-        per-element weights (B, F, T_p, 7)."""
-        b = len(rows)
+    def _diagnostics(self, out: ComposeResult) -> Diagnostics:
+        """One skill's composition in DESIGN.md's layout (``policy.api.Diagnostics``): the lead
+        particle's weights, at the last executed element and at every element, each
+        stream's own world sample, and with K > 1 the particles."""
         idx = min(self.exec_horizon, out.stream_samples.shape[2]) - 1
         w = out.weights[:, 0].permute(0, 2, 1, 3)  # (b, F, T, 7)
-        new = {
-            "weights": w[:, :, idx], "weights_chunk": w,
-            "stream_samples": out.stream_samples[:, 0, ..., :7].permute(0, 2, 1, 3),
-            "particles": out.stream_samples[..., :7].permute(0, 3, 1, 2, 4) if self.cfg.particles > 1 else None,
-            "composed_particles": out.state[..., :7] if self.cfg.particles > 1 else None,
-            "nfe": out.nfe,
-        }
-        if b == B:
-            return new
-        for key, value in new.items():  # envs of several skills in one batch: fill their rows
-            if isinstance(value, torch.Tensor):
-                full = diag.get(key)
-                if full is None or full.shape[1:] != value.shape[1:]:
-                    full = value.new_full((B, *value.shape[1:]), float("nan"))
-                full[rows] = value
-                diag[key] = full
-            else:
-                diag[key] = value
-        return diag
+        many = self.cfg.particles > 1
+        return Diagnostics(stream_samples=out.stream_samples[:, 0, ..., :7].permute(0, 2, 1, 3),
+                           weights=w[:, :, idx], weights_chunk=w,
+                           particles=out.stream_samples[..., :7].permute(0, 3, 1, 2, 4) if many else None,
+                           composed_particles=out.state[..., :7] if many else None, nfe=out.nfe)
 
     def _virtual_poses(self, ee_pose: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
         """(b, K, 7) for the episodes ``envs`` (b,): particle 0 is the true EE pose (b, 7); the

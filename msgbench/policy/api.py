@@ -4,9 +4,60 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import Protocol
 
 import torch
+
+EXEC_HORIZON = 8  # T_a: elements of each chunk the rollout executes before the next call (DESIGN.md)
+
+
+@dataclasses.dataclass
+class Diagnostics:
+    """What one policy call shows of how it made its chunk, for traces and the viewer.
+
+    Batch first: B envs, F streams of the call's skill, K particles, T = T_p; world frame,
+    poses ``[x, y, z, qw, qx, qy, qz]`` (wxyz, metres); weights over the velocity dims
+    ``[x, y, z, rx, ry, rz, gripper]``. Rows of envs a call did not compose (a skill with
+    one stream, beside composed ones) are NaN.
+
+    Attributes:
+        stream_samples: (B, F, T, 7) each stream's own world sample (a single-stream
+            policy: F = 1, its chunk).
+        weights: (B, F, 7) at the last executed element (index T_a - 1) of the lead
+            particle, or None (no composition).
+        weights_chunk: (B, F, T, 7) the lead particle's weights at every element, or None.
+        particles: (B, F, K, T, 7) each stream's particles when K > 1, else None.
+        composed_particles: (B, K, T, 7) every particle's composed chunk when K > 1, else None.
+        nfe: network evaluations per stream in the call, or None.
+    """
+
+    stream_samples: torch.Tensor
+    weights: torch.Tensor | None = None
+    weights_chunk: torch.Tensor | None = None
+    particles: torch.Tensor | None = None
+    composed_particles: torch.Tensor | None = None
+    nfe: int | None = None
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The batch-first tensors that are set, by field name."""
+        return {f.name: v for f in dataclasses.fields(self) if isinstance(v := getattr(self, f.name), torch.Tensor)}
+
+    def rows(self, idx) -> Diagnostics:
+        """The rows ``idx`` (a slice or an index tensor) of every tensor."""
+        return dataclasses.replace(self, **{k: v[idx] for k, v in self.tensors().items()})
+
+    def scatter(self, rows: torch.Tensor, B: int, into: Diagnostics | None = None) -> Diagnostics:
+        """These diagnostics of rows ``rows`` (b,) of a B-row call, placed into ``into`` (the
+        call's other skills so far) or into NaN; a field whose shape differs from ``into``'s
+        (a skill with other F or K) starts again from NaN."""
+        out = {}
+        for k, v in self.tensors().items():
+            full = None if into is None else getattr(into, k)
+            if full is None or full.shape[1:] != v.shape[1:]:
+                full = v.new_full((B, *v.shape[1:]), float("nan"))
+            full[rows] = v
+            out[k] = full
+        return dataclasses.replace(self, **out)
 
 
 @dataclasses.dataclass
@@ -17,14 +68,13 @@ class Chunk:
         poses: (B, T_p, 7) EE target poses.
         gripper: (B, T_p) gripper commands, 1 open, -1 closed.
         progress: (B, T_p) composed skill progress of each element.
-        diagnostics: per-call extras for traces (weights (B, F, groups), particles
-            (B, F, K, T_p, 7), per-stream samples (B, F, T_p, 7), ...).
+        diagnostics: how the chunk was made (:class:`Diagnostics`), or None.
     """
 
     poses: torch.Tensor
     gripper: torch.Tensor
     progress: torch.Tensor
-    diagnostics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    diagnostics: Diagnostics | None = None
 
     def __post_init__(self) -> None:
         if self.poses.ndim != 3 or self.poses.shape[-1] != 7:

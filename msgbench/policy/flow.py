@@ -16,6 +16,7 @@ import msgbench.geometry as g
 
 STATE_DIM = 8
 VEL_DIM = 7
+STEPS = 10  # Euler steps from prior to data, unless a suite or policy says otherwise
 
 
 def split(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -7,7 +7,8 @@ import torch
 import msgbench.geometry as g
 from msgbench.data.dataset import resolve_frame
 from msgbench.policy import rng
-from msgbench.policy.api import Chunk, episode_rows
+from msgbench.policy.api import Chunk, Diagnostics, episode_rows
+from msgbench.policy.flow import STEPS
 from msgbench.policy.stream import StreamModel
 
 
@@ -34,7 +35,7 @@ class SingleStreamPolicy:
             ``reset(seeds)`` each episode draws from its own generator (``policy.rng``).
     """
 
-    def __init__(self, streams: list[StreamModel], *, steps: int = 10, seed: int = 0):
+    def __init__(self, streams: list[StreamModel], *, steps: int = STEPS, seed: int = 0):
         if not streams:
             raise ValueError("a SingleStreamPolicy needs one stream per skill")
         self.streams, self.steps, self.seed = streams, steps, seed
@@ -61,4 +62,4 @@ class SingleStreamPolicy:
             grip[rows] = binary_gripper(gr)
             prog[rows] = heads.progress
         return Chunk(poses=poses, gripper=grip, progress=prog,
-                     diagnostics={"stream_samples": poses[:, None].clone()})
+                     diagnostics=Diagnostics(stream_samples=poses[:, None].clone()))

@@ -18,7 +18,7 @@ from msgbench.run.results import DONE, FAILED, cell_dir, collect_table
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 
-ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "ode_steps", "eta",
+ABLATION_OPTIONS = ("prior", "sample_matching", "condition", "mcmc_steps", "steps", "eta",
                     "normalise_weights", "particles")
 
 

@@ -90,14 +90,13 @@ def build_policy(cell: Cell, streams, demos):
 
     m = cell.method
     if not m.is_msg:
-        return SingleStreamPolicy([s[0] for s in streams], steps=m.ode_steps, seed=cell.seed)
-    extra: dict[str, Any] = {}
-    if m.k > 1:  # particles' virtual poses are drawn from the demos' EE start poses
-        extra["start_poses"] = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
-    return MSGPolicy([list(s) for s in streams], m.composer, m.weighting, steps=m.ode_steps,
-                     normalise_weights=m.normalise_weights, seed=cell.seed,
-                     exec_horizon=cell.eval["exec_horizon"], particles=m.k, mcmc_steps=m.mcmc_steps,
-                     eta=m.eta, sample_matching=m.sample_matching, **extra)
+        return SingleStreamPolicy([s[0] for s in streams], steps=m.steps, seed=cell.seed)
+    cfg = m.compose_config()
+    starts = None
+    if cfg.particles > 1:  # particles' virtual poses are drawn from the demos' EE start poses
+        starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
+    return MSGPolicy([list(s) for s in streams], cfg, exec_horizon=cell.eval["exec_horizon"], seed=cell.seed,
+                     start_poses=starts)
 
 
 def _trace(episode, spec, cell: Cell, index: int) -> Files | None:

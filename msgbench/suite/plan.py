@@ -23,9 +23,13 @@ from msgbench.policy.priors import PriorConfig
 from msgbench.policy.store import stream_path
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
-from msgbench.suite.schema import Method, Suite, TaskEntry
+from msgbench.suite.schema import RENAMED, Method, Suite, TaskEntry
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.spec import TaskSpec
+
+
+# method options renamed since cells were first keyed: the key spells them as it did then
+KEY_NAMES = {new: old for old, new in RENAMED.items()}
 
 
 def content_key(payload: Any) -> str:
@@ -118,8 +122,9 @@ class Cell:
     def identity(self) -> dict[str, Any]:
         """Exactly what changes the cell's results (not its label, not its traces), with the
         evaluation code's version (``versions.EVAL_VERSION``). Options at their defaults that
-        came later (frames, variation) stay out, so earlier keys hold."""
-        method = self.method.model_dump(exclude={"name"})
+        came later (frames, variation) stay out, and renamed options keep the name they were
+        first keyed under (``KEY_NAMES``), so earlier keys hold."""
+        method = {KEY_NAMES.get(k, k): v for k, v in self.method.model_dump(exclude={"name"}).items()}
         if method["frames"] == "sim":
             del method["frames"]
         out = dict(code=versions.EVAL_VERSION, task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
@@ -137,7 +142,8 @@ class Cell:
         m = self.method
         return dict(suite=self.suite, key=self.key, task=self.task.name, demos=self.n_demos, seed=self.seed,
                     method=m.label(), kind="msg" if m.is_msg else "baseline",
-                    baseline=m.baseline, composer=m.composer, weighting=m.weighting, particles=m.k,
+                    baseline=m.baseline, composer=m.composer, weighting=m.weighting,
+                    particles=m.compose_config().particles if m.is_msg else 1,
                     options=m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
                     eval=self.eval, eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
                     demo_key=self.demos.key, variation=self.variation, variation_options=self.variation_options,
@@ -158,7 +164,7 @@ class Plan:
 
 def stream_config(suite: Suite, method: Method) -> StreamConfig:
     return StreamConfig(horizon=suite.model.horizon, net=NetConfig(down_dims=tuple(suite.model.down_dims)),
-                        prior=PriorConfig(kind=method.prior), condition=method.conditioning,
+                        prior=PriorConfig(kind=method.prior), condition=method.condition,
                         frame_rule=suite.eval.frames)
 
 

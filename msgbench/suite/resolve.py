@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from msgbench.suite.loader import SuiteError, load_suite
-from msgbench.suite.schema import Suite
+from msgbench.suite.schema import RENAMED, Suite
 
 SUITES_DIR = Path("suites")
 
@@ -45,6 +45,10 @@ def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
         data.pop("provenance", None)
+        for method in data.get("methods", []):  # a run before a rename wrote the old names
+            for old, new in RENAMED.items():
+                if isinstance(method, dict) and old in method:
+                    method[new] = method.pop(old)
         data.update(overrides or {})
         return Suite.model_validate(data, context={"check_machine": False})
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValidationError) as e:

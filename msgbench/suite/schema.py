@@ -12,13 +12,16 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from msgbench.compose.composers import COMPOSERS
+from msgbench.compose.config import COMPOSERS, DEFAULT_PARTICLES, ComposeConfig
 from msgbench.compose.weights import WEIGHTINGS
+from msgbench.policy.api import EXEC_HORIZON
 from msgbench.policy.baselines import BASELINES
-from msgbench.policy.priors import PRIORS
+from msgbench.policy.priors import PRIORS, PriorConfig
+from msgbench.policy.stream import StreamConfig
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-DEFAULT_PARTICLES = 16  # K for particle weightings when a method does not say
+COMPOSE, STREAM = ComposeConfig(), StreamConfig()  # where the methods' defaults come from
+RENAMED = {"ode_steps": "steps", "conditioning": "condition"}  # old method option -> its name now
 DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (data.demos.record_demos)
 
 Composer = Literal[COMPOSERS]  # type: ignore[valid-type]
@@ -63,23 +66,34 @@ class Strict(BaseModel):
 
 
 class Method(Strict):
-    """One evaluated method. Stream options (prior, conditioning) change the trained
-    streams; the others change only the composition."""
+    """One evaluated method. Stream options (prior, condition) change the trained streams;
+    the others change only the composition. Each option has the name and the default of
+    the field it sets: ``ComposeConfig`` (``compose_config``) or ``StreamConfig``."""
 
     name: str | None = Field(None, description="label in tables; default: built from the options")
     baseline: Baseline | None = None
     composer: Composer | None = None
     weighting: WeightingName | None = None
-    prior: Prior = "pose"
-    conditioning: bool = True
-    sample_matching: bool = True
-    mcmc_steps: int = Field(3, ge=0)
-    particles: int | None = Field(None, ge=1, description="K; default 16 for particle weightings, else 1")
-    ode_steps: int = Field(10, ge=1)
-    eta: float = Field(0.01, gt=0)
-    normalise_weights: bool = True
+    prior: Prior = PriorConfig().kind
+    condition: bool = STREAM.condition
+    sample_matching: bool = COMPOSE.sample_matching
+    mcmc_steps: int = Field(COMPOSE.mcmc_steps, ge=0)
+    particles: int | None = Field(None, ge=1, description=f"K; default {DEFAULT_PARTICLES} for particle "
+                                  "weightings, else 1")
+    steps: int = Field(COMPOSE.steps, ge=1, description="Euler steps of the flow")
+    eta: float = Field(COMPOSE.eta, gt=0)
+    normalise_weights: bool = COMPOSE.normalise_weights
     frames: Literal["sim", "sift", "dino"] = Field(
         "sim", description="object frames at evaluation: the simulator's, or keypoints with this backbone")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, v: Any) -> Any:
+        if isinstance(v, dict):
+            for old, new in RENAMED.items():
+                if old in v:
+                    raise FieldError((old,), f"{old} is now called {new}: write {new}: {v[old]}")
+        return v
 
     @model_validator(mode="after")
     def _one_kind(self) -> Method:
@@ -100,13 +114,14 @@ class Method(Strict):
     def is_msg(self) -> bool:
         return self.composer is not None
 
-    @property
-    def k(self) -> int:
-        """Particles per stream, with the default resolved."""
-        if self.particles is not None:
-            return self.particles
-        return DEFAULT_PARTICLES if (self.weighting or "").startswith("particle") else 1
-
+    def compose_config(self) -> ComposeConfig:
+        """The ComposeConfig of an MSG method (defaults resolved there: particles, ...)."""
+        if not self.is_msg:
+            raise ValueError(f"baseline {self.baseline} composes nothing")
+        return ComposeConfig(composer=self.composer, weighting=self.weighting,
+                             normalise_weights=self.normalise_weights, steps=self.steps,
+                             particles=self.particles, sample_matching=self.sample_matching,
+                             mcmc_steps=self.mcmc_steps, eta=self.eta)
     def label(self) -> str:
         """The method's name in tables: given, or the kind plus every non-default option."""
         if self.name:
@@ -118,9 +133,11 @@ class Method(Strict):
             skip |= {"sample_matching", "mcmc_steps", "eta", "normalise_weights"}
         extras = [f"{f}={getattr(self, f)}" for f in type(self).model_fields
                   if f not in skip and getattr(self, f) != getattr(defaults, f)]
-        if self.is_msg and self.k != defaults.k and not (self.weighting.startswith("particle")
-                                                          and self.k == DEFAULT_PARTICLES):
-            extras.append(f"K={self.k}")
+        if self.is_msg:
+            k = self.compose_config().particles
+            if k != defaults.compose_config().particles and not (self.weighting.startswith("particle")
+                                                                 and k == DEFAULT_PARTICLES):
+                extras.append(f"K={k}")
         return base + "".join(f"+{e}" for e in extras)
 
 
@@ -184,7 +201,7 @@ class EvalOptions(Strict):
 
     episodes: int = Field(30, ge=1)
     split: Literal["test", "val"] = "test"
-    exec_horizon: int = Field(8, ge=1)
+    exec_horizon: int = Field(EXEC_HORIZON, ge=1)
     max_steps: int | None = Field(None, ge=1, description="cap on env steps; default: the task's budget")
     frames: Literal["skill_start", "every_chunk"] = "skill_start"
     skill_timeouts: bool = True

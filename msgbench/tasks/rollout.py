@@ -14,7 +14,7 @@ from typing import Any, Protocol
 import torch
 
 import msgbench.geometry as g
-from msgbench.policy.api import Chunk, Policy
+from msgbench.policy.api import EXEC_HORIZON, Chunk, Diagnostics, Policy
 from msgbench.tasks.batch import CpuEnvs, as_batch
 from msgbench.tasks.env import root_pose, tcp_pose
 from msgbench.tasks.motion import DTYPE, GRIPPER_OPEN
@@ -62,7 +62,7 @@ class RolloutConfig:
     (default: every episode of the batch).
     """
 
-    exec_horizon: int = 8
+    exec_horizon: int = EXEC_HORIZON
     switch_threshold: float = 0.95
     frames: str = "skill_start"
     skill_timeouts: Sequence[int] | None = None
@@ -112,7 +112,7 @@ class Episode:
     gripper: torch.Tensor
     skill: torch.Tensor
     calls: list[int]
-    diagnostics: list[dict[str, Any]]
+    diagnostics: list[Diagnostics | None]
     objects: dict[str, torch.Tensor] | None = None
     chunks: list[Chunk] | None = None
     scene_meshes: dict | None = None
@@ -142,10 +142,9 @@ def _frame_names(spec: TaskSpec) -> list[str]:
     return [f for f in spec.frames if any(f in s.frames for s in spec.skills)]
 
 
-def _row(diagnostics: dict[str, Any], j: int, b: int) -> dict[str, Any]:
-    """Row j of a batched call's diagnostics (batch-first tensors of b rows; leading dim kept)."""
-    return {k: v[j:j + 1] if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == b else v
-            for k, v in diagnostics.items()}
+def _row(diagnostics: Diagnostics | None, j: int) -> Diagnostics | None:
+    """Row j of a batched call's diagnostics (leading dim kept)."""
+    return None if diagnostics is None else diagnostics.rows(slice(j, j + 1))
 
 
 class _Record:
@@ -262,10 +261,9 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
         clocks.policy += time.perf_counter() - tp
         clocks.calls += 1
         clocks.rows += len(rows)
-        b_call = len(rows)
         for j, b in enumerate(rows.tolist()):
             recs[b].calls.append(t)
-            recs[b].diags.append(_row(chunk.diagnostics, j, b_call))
+            recs[b].diags.append(_row(chunk.diagnostics, j))
             if recs[b].chunks is not None:
                 recs[b].chunks.append(Chunk(poses=chunk.poses[j:j + 1], gripper=chunk.gripper[j:j + 1],
                                             progress=chunk.progress[j:j + 1]))

@@ -41,9 +41,12 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # traces are read without torch; only this annotation names the policy's class
+    from msgbench.policy.api import Diagnostics
 
 TRACE_VERSION = 1
 CAMERA_JPEG_QUALITY = 85
@@ -195,28 +198,28 @@ class EpisodeTrace:
         n_frames = [len(s.frames) for s in spec.skills]
         F_call = np.array([_n_streams(d, n_frames[k]) for d, k in zip(diags, call_skill)], dtype=np.int64)
         F = max(1, int(F_call.max(initial=1)))
-        K = max((d["particles"].shape[1] for d in diags if d.get("particles") is not None), default=0)
+        K = max((d.particles.shape[1] for d in diags if d is not None and d.particles is not None), default=0)
         weights, samples = np.full((C, F, 7), np.nan), np.full((C, F, T, 7), np.nan)
         particles = np.full((C, F, K, T, 7), np.nan) if K > 1 else None
         for c, d in enumerate(diags):
             f = F_call[c]
             if f == 0:
                 continue
-            if "stream_samples" in d:
-                samples[c, :f] = d["stream_samples"]
+            if d is not None:
+                samples[c, :f] = d.stream_samples
             else:  # a lone stream passed straight through: its sample is the chunk
                 samples[c, 0] = composed[c]
             if np.isnan(composed[c]).all():  # no recorded chunk: the lead particle, or the lone stream
-                lead = d.get("composed_particles")
+                lead = None if d is None else d.composed_particles
                 composed[c] = lead[0] if lead is not None else (samples[c, 0] if f == 1 else np.nan)
-            if "weights_chunk" in d:
-                weights[c, :f] = d["weights_chunk"][:, min(n_exec[c], T) - 1]
-            elif "weights" in d:
-                weights[c, :f] = d["weights"]
+            if d is not None and d.weights_chunk is not None:
+                weights[c, :f] = d.weights_chunk[:, min(n_exec[c], T) - 1]
+            elif d is not None and d.weights is not None:
+                weights[c, :f] = d.weights
             elif f == 1:
                 weights[c, 0] = 1.0
-            if particles is not None and d.get("particles") is not None:
-                particles[c, :f, : d["particles"].shape[1]] = d["particles"]
+            if particles is not None and d is not None and d.particles is not None:
+                particles[c, :f, : d.particles.shape[1]] = d.particles
         step_progress = np.full(S, np.nan)
         for c in range(C):
             n = min(int(n_exec[c]), T)
@@ -293,25 +296,23 @@ def _unpack_scene(f, names: Sequence[str]):
     return meshes, out_poses
 
 
-def _row0(diag: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Batch row 0 of every tensor in a call's diagnostics."""
-    return {k: _np(v[0]) for k, v in diag.items() if hasattr(v, "shape") and getattr(v, "ndim", 0) > 0}
+def _row0(diag: Diagnostics | None) -> Diagnostics | None:
+    """Batch row 0 of a call's diagnostics, its tensors as float64 numpy arrays."""
+    return None if diag is None else dataclasses.replace(diag, **{k: _np(v[0]) for k, v in diag.tensors().items()})
 
 
-def _horizon(episode, diags: list[dict]) -> int:
+def _horizon(episode, diags: list[Diagnostics | None]) -> int:
     if episode.chunks:
         return int(episode.chunks[0].poses.shape[1])
     for d in diags:
-        if "stream_samples" in d:
-            return int(d["stream_samples"].shape[1])
+        if d is not None:
+            return int(d.stream_samples.shape[1])
     return 1
 
 
-def _n_streams(diag: dict, n_frames: int) -> int:
-    if "stream_samples" in diag:
-        return int(diag["stream_samples"].shape[0])
-    if "weights" in diag:
-        return int(diag["weights"].shape[0])
+def _n_streams(diag: Diagnostics | None, n_frames: int) -> int:
+    if diag is not None:
+        return int(diag.stream_samples.shape[0])
     return 1 if n_frames == 1 else 0  # MSGPolicy passes a lone stream through without diagnostics
 
 
