@@ -10,7 +10,7 @@ each composer needs, with no composition logic. Effective frequency = 8 / latenc
 
 Every case is timed once per round, round after round (``--repeats`` rounds), and the
 median per case is reported: on a shared machine a slow spell then hits every case alike.
-``--impl both`` adds the reference composers (``*_ref_ms``) to the same rounds;
+``--impl both`` adds the reference backend (``*_ref_ms``) to the same rounds;
 ``--eval-modes`` times the ways of evaluating the two streams (``compose.batched``).
 ``--split`` also times the network calls inside each MSG call (``*_in_net_ms``): total /
 in-network is the composition overhead measured within the same calls, which a busy
@@ -176,7 +176,7 @@ def main() -> None:
     cases["flow_net_ms"] = net_case(1, steps + 1)
     cases["mcmc_net_ms"] = net_case(1, steps * (mcmc + 1) + 1)
     cases["particle_net_ms"] = net_case(16, steps + 1)
-    # what the fused composers run: at t = 1 only the heads are read, so only they are evaluated
+    # what the composers run: at t = 1 only the heads are read, so only they are evaluated
     cases["ensemble_min_net_ms"] = net_case(1, steps, heads=1)
     cases["mcmc_min_net_ms"] = net_case(1, steps * (mcmc + 1), heads=1)
     if args.eval_modes:

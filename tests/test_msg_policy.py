@@ -1,5 +1,7 @@
 """MSGPolicy: composition of trained streams behind the rollout interface; swap without retraining."""
 
+import json
+
 import pytest
 import torch
 
@@ -115,9 +117,34 @@ def test_policy_bundle_round_trip_is_bit_identical(tmp_path):
         a = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
         b = back.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([k]))
         assert torch.equal(a.poses, b.poses) and torch.equal(a.progress, b.progress)
+    # a version-1 bundle kept the weighting beside the compose options: still read
+    meta = json.loads((tmp_path / "bundle" / "policy.json").read_text())
+    compose = {k: v for k, v in meta["compose"].items() if k not in ("weighting", "normalise_weights")}
+    old = {**meta, "version": 1, "weighting": "logvar_2d", "normalise_weights": True, "compose": compose}
+    (tmp_path / "bundle" / "policy.json").write_text(json.dumps(old))
+    assert load_policy(tmp_path / "bundle").cfg == policy.cfg
     (tmp_path / "bundle" / "policy.json").write_text("{")
     with pytest.raises(CheckpointError, match="policy.json: cannot be read"):
         load_policy(tmp_path / "bundle")
+
+
+def test_diagnostics_of_a_batch_in_two_skills():
+    """Skill 0 composes two streams, skill 1 passes one through: the call's diagnostics hold
+    skill 0's rows and NaN in the others, as each row gets alone."""
+    skills = [[_stream("EE", 0), _stream("cube", 0, seed=1)], [_stream("cube", 1, seed=2)]]
+    ee, frames = _frames()
+    two = {n: p.expand(2, 7) for n, p in frames.items()}
+    policy = MSGPolicy(skills, ComposeConfig("flow", weighting="linear"), seed=2)
+    policy.reset([0, 1])
+    both = policy.predict(ee.expand(2, 7), two, torch.ones(2, dtype=DT), skill=torch.tensor([1, 0])).diagnostics
+    assert both.stream_samples.shape == (2, 2, 16, 7) and both.weights.shape == (2, 2, 7)
+    assert bool(both.stream_samples[0].isnan().all()) and bool(both.weights[0].isnan().all())
+    assert both.nfe == 11 and both.particles is None
+    policy.reset([0, 1])
+    alone = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]), envs=torch.tensor([1]))
+    assert torch.equal(both.rows(slice(1, 2)).stream_samples, alone.diagnostics.stream_samples)
+    policy.reset([0])
+    assert policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([1])).diagnostics is None
 
 
 @pytest.mark.parametrize("kind", ["mlp", "unet"])

@@ -52,6 +52,8 @@ MALFORMED = {
     "unknown baseline": (GOOD.replace("- object_frame", "- objectframe"),
                          ["methods[0].baseline", "'object_frame'", "got 'objectframe'"]),
     "composer without weighting": (GOOD + "  - {composer: flow}\n", ["methods[2]", "needs a weighting"]),
+    "a renamed option": (GOOD + "  - {composer: flow, weighting: linear, ode_steps: 5}\n",
+                         ["s.yaml:7:", "methods[2].ode_steps", "now called steps", "steps: 5"]),
     "same method twice": (GOOD + "  - {composer: ensemble, weighting: exponential}\n",
                           ["same options", "msg:ensemble:exponential"]),
     "missing methods": ("name: t\ntasks: [PickCube]\ndemos: [5]\n", ["methods", "Field required"]),
@@ -184,6 +186,27 @@ def test_shipped_suites_expand_to_the_paper_tables():
     assert len(main.cells) == 11 * 3 * 7
     for name in ("smoke", "ci", "scaling"):
         assert make_plan(load_suite(f"suites/{name}.yaml")).cells
+
+
+def test_a_method_builds_the_compose_config_with_the_same_names_and_defaults():
+    from msgbench.compose.config import DEFAULT_PARTICLES, ComposeConfig
+    from msgbench.policy.stream import StreamConfig
+    from msgbench.suite.plan import stream_config
+
+    suite = load_suite(write(Path(pytest.importorskip("tempfile").mkdtemp()), GOOD
+                             + "  - {composer: mcmc, weighting: logvar_2d, steps: 4, mcmc_steps: 2, eta: 0.1, "
+                               "sample_matching: false}\n"
+                             + "  - {composer: flow, weighting: particle_2d, condition: false}\n"))
+    plain, mcmc, particle = (m.compose_config() for m in suite.methods[1:])
+    assert plain == ComposeConfig("ensemble", weighting="exponential")  # every default is ComposeConfig's
+    assert mcmc == ComposeConfig("mcmc", weighting="logvar_2d", steps=4, mcmc_steps=2, eta=0.1, sample_matching=False)
+    assert particle.particles == DEFAULT_PARTICLES and plain.particles == 1
+    assert stream_config(suite, suite.methods[3]).condition is False
+    assert stream_config(suite, suite.methods[1]).condition is StreamConfig().condition
+    for option in ("steps", "sample_matching", "mcmc_steps", "eta", "normalise_weights"):  # one name, one default
+        assert getattr(suite.methods[1], option) == getattr(ComposeConfig(), option), option
+    with pytest.raises(ValueError, match="composes nothing"):
+        suite.methods[0].compose_config()
 
 
 def test_tab2_variants_share_each_stream():

@@ -26,7 +26,7 @@ from msgbench.compose.streams import FrameStream
 
 
 def supports(streams) -> bool:
-    """The fused path needs FrameStreams (frame, normaliser and Gaussian prior known) of one batch."""
+    """The fused backend needs FrameStreams whose frames share one batch size B."""
     return all(isinstance(s, FrameStream) for s in streams) and len({s.frame.shape[0] for s in streams}) == 1
 
 

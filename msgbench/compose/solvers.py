@@ -40,10 +40,9 @@ def flow_times(steps: int) -> list[float]:
 
 def initial_states(backend: Backend, K: int, matched: bool, generator: rng.Generator) -> torch.Tensor:
     """World z0 in the priors' dtype: (B, K, T, 1, 8) matched, else (B, K, T, F, 8)."""
-    draw = lambda s: s.prior.sample(K, generator, quat=backend.quat)  # noqa: E731
-    if matched:
-        return backend.to_world(draw(backend.streams[0])[..., None, :])[..., :1, :]
-    return backend.to_world(torch.stack([draw(s) for s in backend.streams], dim=-2))
+    streams = backend.streams[:1] if matched else backend.streams
+    local = torch.stack([s.prior.sample(K, generator, quat=backend.quat) for s in streams], dim=-2)
+    return backend.to_world(local)[..., :local.shape[-2], :]  # matched: stream 0's draw, in stream 0's map
 
 
 class Solver:
@@ -97,7 +96,9 @@ class Solver:
         return self.weighting(WeightInputs(progress=prog, logvar=lv_world, endpoints=samples), b.F)[1]
 
     def result(self, state, progress, weights, samples, states) -> ComposeResult:
-        cast = (lambda x: None if x is None else x.to(self.backend.out))  # noqa: E731
+        def cast(x):
+            return None if x is None else x.to(self.backend.out)
+
         return ComposeResult(state=cast(state), progress=cast(progress), weights=cast(weights),
                              stream_samples=cast(samples), states=None if states is None else [cast(s) for s in states],
                              nfe=self.nfe)

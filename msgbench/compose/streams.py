@@ -14,8 +14,8 @@ Shapes: states (B, K, T, 8) = [pos(3), quat wxyz(4), gripper(1)], velocities
 (B, K, T, 7) = [linear(3), body angular(3), gripper(1)]. B envs, K particles, T horizon.
 Frames (B, 7) broadcast over K and T.
 
-Priors: :class:`GaussianPrior` (``pose``, ``standard``) or :class:`MixturePrior`
-(``mixture``: one Gaussian component per demo frame pose).
+Priors (``compose.priors``): :class:`GaussianPrior` (``pose``, ``standard``) or
+:class:`MixturePrior` (``mixture``: one Gaussian component per demo frame pose).
 """
 
 from __future__ import annotations
@@ -64,11 +64,11 @@ class FrameStream:
         norm: the stream's position normaliser (shift, alpha); identity by default.
         name: for messages.
         dtype: the dtype the field computes in (a network's parameters); the fused
-            composers run their loop in it. Default: the frame's.
+            backend runs its loop in it. Default: the frame's.
     """
 
     def __init__(self, field: Callable[[torch.Tensor, torch.Tensor], FieldOut], frame: torch.Tensor,
-                 prior: GaussianPrior, *, norm: Normalizer | None = None, name: str = "stream",
+                 prior: GaussianPrior | MixturePrior, *, norm: Normalizer | None = None, name: str = "stream",
                  dtype: torch.dtype | None = None):
         self.field, self.prior, self.name = field, prior, name
         self.frame = g.check_pose(frame, "frame")
@@ -122,7 +122,7 @@ class FrameStream:
 
     def prior_world(self) -> tuple[torch.Tensor, torch.Tensor]:
         """World image of a Gaussian prior: mean (B, K', T, 8) (K' = 1, or K per-particle means)
-    and std (3,) [pos m, rot rad, gripper]."""
+        and std (3,) [pos m, rot rad, gripper]."""
         if isinstance(self.prior, MixturePrior):
             raise TypeError(f"stream {self.name}: a mixture prior has no single mean; use prior_components_world")
         return self.to_world(self.prior.particle_means()), self.prior.world_std(self.norm).to(self.prior.dtype)
