@@ -20,7 +20,7 @@ DEMO_VERSION = 1
 # units, variance, train, checkpoint contents).
 TRAIN_VERSION = 1
 
-# Evaluating a cell: compose/ (composers, weightings, the fused and batched paths),
+# Evaluating a cell: compose/ (solvers, both backends, scores, weightings, batched evaluation),
 # policy/single.py and api.py, tasks/rollout.py and env.py, perception/, run/stages.py's
 # evaluate_cell and build_policy. Bump it whenever a change to composition, rollout or
 # evaluation code changes any result (success, steps, episode rows), batched evaluation
