@@ -105,6 +105,7 @@ class Solver:
 
     # ------------------------------------------------------------ composers
     def ensemble(self, Z0: torch.Tensor) -> ComposeResult:
+        """Each stream integrated alone from z0 (B, K, T, F', 8), then the weighted mean."""
         b, steps = self.backend, self.cfg.steps
         zm = b.to_model(Z0).to(b.dtype)  # (B, K, T, F, 8): each stream in its own units
         ts = flow_times(steps)
@@ -140,6 +141,8 @@ class Solver:
         return Z
 
     def flow(self, Z0: torch.Tensor, steps: int, M: int) -> ComposeResult:
+        """The composed velocity integrated from z0 (B, K, T, F', 8) in ``steps`` Euler steps,
+        with M corrector steps before each step at t < 1 (M = 0: plain flow)."""
         b, cfg = self.backend, self.cfg
         matched = Z0.shape[-2] == 1
         Z = Z0.to(b.dtype)
