@@ -1,4 +1,4 @@
-"""Choose inference options (eta, mcmc_steps, particles, ode_steps) on validation seeds (not a test).
+"""Choose inference options (eta, mcmc_steps, particles, steps) on validation seeds (not a test).
 
     python benchmarks/tune.py suites/tune.yaml [--workers 2] [--episodes N] [--tasks A,B] \
         [--out docs/tuning/tune.json]
@@ -28,7 +28,7 @@ from msgbench.suite.loader import SuiteError, load_suite
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Method
 
-TUNED = ("eta", "mcmc_steps", "particles", "ode_steps")
+TUNED = ("eta", "mcmc_steps", "particles", "steps")
 
 
 def grid_groups(methods: list[Method]) -> list[list[str]]:

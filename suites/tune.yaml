@@ -3,7 +3,7 @@
 # docs/tuning/tune.json. Two multi-object tasks, where composition matters most.
 name: tune
 description: >-
-  The inference-option grid (eta and mcmc_steps of flow + MCMC, ode_steps of flow
+  The inference-option grid (eta and mcmc_steps of flow + MCMC, the Euler steps of flow
   composition, particles of particle weighting) on validation seeds.
 tasks: [PickCube, StackCube]
 demos: [10]
@@ -15,7 +15,7 @@ methods:
     composer: mcmc
     weighting: exponential
   - grid:
-      ode_steps: [5, 10, 20]
+      steps: [5, 10, 20]
     composer: flow
     weighting: exponential
   - grid:

@@ -52,6 +52,8 @@ MALFORMED = {
     "unknown baseline": (GOOD.replace("- object_frame", "- objectframe"),
                          ["methods[0].baseline", "'object_frame'", "got 'objectframe'"]),
     "composer without weighting": (GOOD + "  - {composer: flow}\n", ["methods[2]", "needs a weighting"]),
+    "a renamed option": (GOOD + "  - {composer: flow, weighting: linear, ode_steps: 5}\n",
+                         ["s.yaml:7:", "methods[2].ode_steps", "now called steps", "steps: 5"]),
     "same method twice": (GOOD + "  - {composer: ensemble, weighting: exponential}\n",
                           ["same options", "msg:ensemble:exponential"]),
     "missing methods": ("name: t\ntasks: [PickCube]\ndemos: [5]\n", ["methods", "Field required"]),
@@ -176,7 +178,7 @@ def test_extends_cycle_is_an_error(tmp_path):
 
 def test_shipped_suites_expand_to_the_paper_tables():
     ablation = make_plan(load_suite("suites/ablation.yaml"))
-    grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.conditioning
+    grid = [m for m in ablation.suite.methods if m.is_msg and m.prior == "pose" and m.condition
             and m.sample_matching and m.composer in ("ensemble", "flow", "mcmc")]
     assert len(grid) == 24  # Tab. II: 3 composers x 8 weightings
     assert len(ablation.suite.methods) == 66 and len(ablation.cells) == 5 * 3 * 66
@@ -184,6 +186,27 @@ def test_shipped_suites_expand_to_the_paper_tables():
     assert len(main.cells) == 11 * 3 * 7
     for name in ("smoke", "ci", "scaling"):
         assert make_plan(load_suite(f"suites/{name}.yaml")).cells
+
+
+def test_a_method_builds_the_compose_config_with_the_same_names_and_defaults():
+    from msgbench.compose.config import DEFAULT_PARTICLES, ComposeConfig
+    from msgbench.policy.stream import StreamConfig
+    from msgbench.suite.plan import stream_config
+
+    suite = load_suite(write(Path(pytest.importorskip("tempfile").mkdtemp()), GOOD
+                             + "  - {composer: mcmc, weighting: logvar_2d, steps: 4, mcmc_steps: 2, eta: 0.1, "
+                               "sample_matching: false}\n"
+                             + "  - {composer: flow, weighting: particle_2d, condition: false}\n"))
+    plain, mcmc, particle = (m.compose_config() for m in suite.methods[1:])
+    assert plain == ComposeConfig("ensemble", weighting="exponential")  # every default is ComposeConfig's
+    assert mcmc == ComposeConfig("mcmc", weighting="logvar_2d", steps=4, mcmc_steps=2, eta=0.1, sample_matching=False)
+    assert particle.particles == DEFAULT_PARTICLES and plain.particles == 1
+    assert stream_config(suite, suite.methods[3]).condition is False
+    assert stream_config(suite, suite.methods[1]).condition is StreamConfig().condition
+    for option in ("steps", "sample_matching", "mcmc_steps", "eta", "normalise_weights"):  # one name, one default
+        assert getattr(suite.methods[1], option) == getattr(ComposeConfig(), option), option
+    with pytest.raises(ValueError, match="composes nothing"):
+        suite.methods[0].compose_config()
 
 
 def test_tab2_variants_share_each_stream():
@@ -217,7 +240,7 @@ def test_cell_keys_are_stable_and_sensitive_to_exactly_their_options(tmp_path):
     # episodes, split, seeds, demo count and composition options each change the cell
     for change in ("eval: {episodes: 9}\n", "eval: {split: val}\n", "seeds: [3]\n"):
         assert {c.key for c in _one(base + change, tmp_path)}.isdisjoint({c.key for c in a}), change
-    odes = _one(base.replace("name: mine", "name: mine, ode_steps: 5"), tmp_path)
+    odes = _one(base.replace("name: mine", "name: mine, steps: 5"), tmp_path)
     assert odes[2].key != a[2].key and odes[0].key == a[0].key
 
 
@@ -226,7 +249,7 @@ def test_stream_keys_change_with_training_options_only(tmp_path):
         return {j.id: j for j in make_plan(load_suite(write(tmp_path, text))).stream_jobs.values()}
 
     base = streams(GOOD)
-    composition = streams(GOOD + "  - {composer: mcmc, weighting: particle_2d, particles: 4, ode_steps: 3}\n")
+    composition = streams(GOOD + "  - {composer: mcmc, weighting: particle_2d, particles: 4, steps: 3}\n")
     assert set(composition) == set(base)  # composition options train nothing new
     for change in ("train: {steps: 10}\n", "demos: [6]\n", "seeds: [1]\n", "model: {horizon: 8}\n"):
         assert set(streams(GOOD.replace("demos: [5]\n", "") + ("" if "demos" in change else "demos: [5]\n")

@@ -25,7 +25,7 @@ from msgbench.tasks.registry import get_task
 #: an episode ends on success) and at the episode's last step.
 METRICS = {"success": "success once", "success_at_end": "success at the end"}
 
-ABLATION_OPTIONS = ("prior", "sample_matching", "conditioning", "mcmc_steps", "ode_steps", "eta",
+ABLATION_OPTIONS = ("prior", "sample_matching", "condition", "mcmc_steps", "steps", "eta",
                     "normalise_weights", "particles")
 
 
