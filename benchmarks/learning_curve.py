@@ -15,7 +15,8 @@ For every (task, width, schedule, steps) it trains the object-frame streams of t
 - the training seconds of each stream (one thread).
 
 Rows are appended to ``--out`` as JSON lines, one per budget, so an interrupted run
-resumes where it stopped. ``--summary`` prints the table of a finished file.
+resumes where it stopped. ``--summary`` prints every row of the file, ``--markdown`` the
+README's table (budgets x tasks; a mean over fewer tasks than the rest is starred).
 """
 
 from __future__ import annotations
@@ -123,6 +124,32 @@ def summary(path: Path) -> None:
               f"{mean([t['pos_mm'] for t in trn]):>8.1f} {(max(secs) if secs else float('nan')):>7.0f}")
 
 
+def markdown(path: Path) -> None:
+    """Budgets x tasks: validation success [95% CI] and held-out position error (mm), and
+    their means over the tasks measured at every budget."""
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    budgets = sorted({(tuple(r["width"]), r["schedule"], r["steps"]) for r in rows},
+                     key=lambda b: (b[1] != "cosine", b[0], b[2]))
+    at = {(r["task"], tuple(r["width"]), r["schedule"], r["steps"]): r for r in rows}
+    print("| width | schedule | steps | " + " | ".join(tasks) + " | mean success | mean held-out mm |")
+    print("|---|---|---|" + "---|" * len(tasks) + "---|---|")
+    for width, schedule, steps in budgets:
+        cells, succ, err = [], [], []
+        for task in tasks:
+            r = at.get((task, width, schedule, steps))
+            if r is None:
+                cells.append("–")
+                continue
+            mm = sum(s["held_out"]["pos_mm"] for s in r["streams"]) / len(r["streams"])
+            cells.append(f"{r['success']:.2f} [{r['ci'][0]:.2f}, {r['ci'][1]:.2f}], {mm:.1f} mm")
+            succ.append(r["success"])
+            err.append(mm)
+        star = "" if len(succ) == len(tasks) else " *"
+        print(f"| {'x'.join(map(str, width))} | {schedule} | {steps} | " + " | ".join(cells)
+              + f" | {sum(succ) / len(succ):.2f}{star} | {sum(err) / len(err):.1f}{star} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube", "PegInsertionSide", "OpenDrawer"])
@@ -132,9 +159,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("docs/tuning/learning_curve.jsonl"))
     parser.add_argument("--summary", action="store_true", help="print the table of --out and stop")
+    parser.add_argument("--markdown", action="store_true", help="print --out as the README's table and stop")
     args = parser.parse_args()
-    if args.summary:
-        summary(args.out)
+    if args.summary or args.markdown:
+        (markdown if args.markdown else summary)(args.out)
         return
     torch.set_num_threads(1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
