@@ -131,7 +131,7 @@ def train(
     seed: int = typer.Option(0, "--seed", min=0, help="first demo seed, and the training seed"),
     streams: str = typer.Option("msg", help="which streams: msg (every skill's frames) or a baseline: "
                                 "start_frame, object_frame, acpl, global"),
-    steps: int = typer.Option(1500, min=1, help="optimiser steps per stream"),
+    steps: int = typer.Option(None, min=1, help="optimiser steps per stream (default: TrainConfig's)"),
 ) -> None:
     """Train (or reuse from the cache) the streams of TASK on N demos, with a progress bar each.
 
@@ -164,7 +164,7 @@ def train(
     from msgbench.policy.checkpoint_header import CheckpointError
 
     torch.set_num_threads(1)  # one core per process: two threads were several times slower here
-    cfg, train_cfg = StreamConfig(), TrainConfig(steps=steps, seed=seed)
+    cfg, train_cfg = StreamConfig(), TrainConfig(**({} if steps is None else {"steps": steps}), seed=seed)
     try:  # every cached demo set and checkpoint is verified against its SHA-256 first
         demos = get_demos(spec, n, seed)
         with Progress() as bar:

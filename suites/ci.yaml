@@ -13,6 +13,8 @@ methods:
 train:
   steps: 40
   batch: 64
+model:
+  down_dims: [32, 64]  # the smallest net that trains in the test's budget
 eval:
   episodes: 2
   max_steps: 24

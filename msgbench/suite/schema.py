@@ -19,12 +19,14 @@ from msgbench.policy.api import EXEC_HORIZON
 from msgbench.policy.baselines import BASELINES
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
+from msgbench.policy.train import TrainConfig
 from msgbench.tasks.registry import UnknownTaskError, get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.variation import Variation
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-COMPOSE, STREAM = ComposeConfig(), StreamConfig()  # where the methods' defaults come from
+# where the defaults of the methods, the model and training come from
+COMPOSE, STREAM, TRAIN = ComposeConfig(), StreamConfig(), TrainConfig()
 RENAMED = {"ode_steps": "steps", "conditioning": "condition"}  # old method option -> its name now
 DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (tasks.recording.record_demos)
 
@@ -185,15 +187,15 @@ class TrainOptions(Strict):
     """steps per stream, or a fixed number of epochs over each stream's samples (the same
     for every demo count, as in the paper's data-scaling study)."""
 
-    steps: int = Field(1500, ge=1)
+    steps: int = Field(TRAIN.steps, ge=1)
     epochs: float | None = Field(None, gt=0)
-    batch: int = Field(128, ge=1)
-    lr: float = Field(1e-3, gt=0)
+    batch: int = Field(TRAIN.batch, ge=1)
+    lr: float = Field(TRAIN.lr, gt=0)
 
 
 class ModelOptions(Strict):
-    horizon: int = Field(16, ge=2)
-    down_dims: tuple[int, ...] = Field((32, 64), min_length=1)
+    horizon: int = Field(STREAM.horizon, ge=2)
+    down_dims: tuple[int, ...] = Field(STREAM.net.down_dims, min_length=1)
 
 
 class EvalOptions(Strict):
