@@ -292,7 +292,10 @@ def test_weight_schedule_figure_from_recorded_traces(recorded, tmp_path):
     first = df[(df["call"] == 0) & (df["group"] == "rotation")]["weight"].item()
     assert first == pytest.approx(trace.group_weights()[0, 0, 1])
     targets = demo_targets_from_checkpoints(recorded["checkpoints"], ["grasp", "carry"])
-    assert list(targets) == ["grasp", "carry"] and all(len(t) == 2 and t[0].shape == (10, 6) for t in targets.values())
+    assert list(targets) == ["grasp", "carry"]
+    # one row per aligned time step of the skill, the same steps for both of its streams
+    assert all(len(t) == 2 and t[0].shape == t[1].shape and t[0].shape[0] > 10 and t[0].shape[1] == 6
+               for t in targets.values())
     full = plot_weight_schedules(tmp_path / "full.png", traces=traces, demo_targets=targets, title="PickCube")
     bare = plot_weight_schedules(tmp_path / "bare.png", traces={})
     a = np.asarray(Image.open(full).convert("L")).astype(int)
