@@ -69,6 +69,8 @@ def test_main_table_means_std_and_marks(results):
     assert failed.failed == 1 and failed.episodes == 10 and failed.text().endswith("*")
     at_end = r.stat("msg:flow:exponential", ["PickCube"], 5, metric="success_at_end")
     assert at_end.mean == pytest.approx(0.55) and (at_end.lo, at_end.hi) == pytest.approx(wilson_interval(11, 20))
+    with pytest.raises(ValueError, match="unknown metric 'success_once'"):
+        r.stat("msg:flow:exponential", ["PickCube"], 5, metric="success_once")
     assert main_table(r, 5, metric="success_at_end").loc["msg:flow:exponential", "PickCube"].startswith("0.55 ± 0.05 [")
     table = main_table(r, 5)
     assert list(table.columns) == ["PickCube", "OpenDrawer", "single-object avg", "multi-object avg", "all tasks"]

@@ -24,6 +24,7 @@ and ``fused.FusedBackend`` (batched frame maps, the loop in the fields' float32)
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 from types import ModuleType
 
@@ -34,7 +35,7 @@ from msgbench.compose.batched import evaluate_fields
 HEADS = ("progress", "logvar")
 
 
-class Backend:
+class Backend(abc.ABC):
     """The shared part: the streams, the dtypes and the evaluation of the fields.
 
     Args:
@@ -63,24 +64,31 @@ class Backend:
         units, each None unless named in ``heads`` and given by every field."""
         return evaluate_fields(self.streams, zm, self.time(t), heads=heads, velocity=velocity)
 
-    # ------------------------------------------------------------ given by each backend
+    # ------------------------------------------------------------ given by each backend (see the module doc)
+    @abc.abstractmethod
     def to_model(self, Z: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """World states Z (B, K', T, F' in {1, F}, 8) -> model states (..., F, 8), stream f in its own units."""
 
+    @abc.abstractmethod
     def to_world(self, zm: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Model states (..., F, 8) -> world states (..., F, 8)."""
 
+    @abc.abstractmethod
     def velocity_to_world(self, v: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Model-unit velocities (..., F, 7) -> world (``v_world = R_f (alpha v)``)."""
 
+    @abc.abstractmethod
     def logvar_to_world(self, lv: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Model-unit log variances (..., F, L) -> world units and frame (6D: ``diag(R Sigma R^T)``)."""
 
+    @abc.abstractmethod
     def euler(self, z: torch.Tensor, v: torch.Tensor, dt: float) -> torch.Tensor:
-        raise NotImplementedError
+        """One Euler step of states z (..., 8) along body-frame velocities v (..., 7) on R^3 x S^3 x R."""
 
+    @abc.abstractmethod
     def fixed_left(self, q: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        raise NotImplementedError
+        """``p -> q * p`` for a quaternion q that stays fixed during a call."""
 
+    @abc.abstractmethod
     def source_noise(self, scale: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        raise NotImplementedError
+        """``eps -> scale * (R_0 eps_lin, eps_rot, eps_grip)``: unit noise in the source stream's frame."""

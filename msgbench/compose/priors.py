@@ -8,6 +8,7 @@ with the quaternion operations of the caller (``msgbench.geometry`` or ``kernels
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from types import ModuleType
 
@@ -19,7 +20,7 @@ from msgbench.policy.priors import perturb
 from msgbench.policy.units import Normalizer
 
 
-class _Isotropic:
+class _Isotropic(abc.ABC):
     """Shared by both priors: K draws around means, one std per group."""
 
     pos_std: float
@@ -30,13 +31,13 @@ class _Isotropic:
     def dtype(self) -> torch.dtype:
         return self.components().dtype
 
+    @abc.abstractmethod
     def components(self) -> torch.Tensor:
         """(B, M, T, 8): the component means (M = 1 for a Gaussian)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def centres(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         """(B, K' in {1, K}, T, 8): the means the K draws are taken around."""
-        raise NotImplementedError
 
     def sample(self, K: int, generator: rng.Generator = None, *, quat: ModuleType = quaternion) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws (a mixture first picks a component per chunk)."""

@@ -136,7 +136,7 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
             for be, bm in zip(ema.buffers(), model.buffers()):
                 be.copy_(bm)
         if progress is not None:
-            progress(step + 1, float(loss))
+            progress(step + 1, float(loss.detach()))
     return ema.eval()
 
 

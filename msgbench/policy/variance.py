@@ -74,10 +74,10 @@ def variance_table(poses: torch.Tensor, progress: torch.Tensor, demo: torch.Tens
     if len(ids) < 2:
         raise ValueError(f"logvar targets need at least 2 demos of the skill, got {len(ids)}")
     poses, progress = poses.to(torch.float64), progress.to(torch.float64)
-    counts = torch.stack([(demo == d).sum() for d in ids])
-    n = int(n_steps or counts.median())
+    rows = [demo == d for d in ids]
+    n = int(n_steps or torch.stack([r.sum() for r in rows]).median())
     grid = (torch.arange(n, dtype=torch.float64) + 1) / n
-    aligned = torch.stack([_resample(poses[demo == d], progress[demo == d], grid) for d in ids], 1)  # (N, D, 7)
+    aligned = torch.stack([_resample(poses[r], progress[r], grid) for r in rows], 1)  # (N, D, 7)
     mean = g.weighted_pose_mean(aligned, torch.ones(aligned.shape[:2], dtype=torch.float64))
     tangent = g.pose_log(mean.unsqueeze(1).expand_as(aligned), aligned)
     return VarianceTable(tangent.var(dim=1, unbiased=True).clamp_min(MIN_VAR).log())

@@ -23,7 +23,7 @@ from msgbench.tasks.registry import get_task
 
 #: The two success conventions of ManiSkill: at any step (the headline, as in RLBench where
 #: an episode ends on success) and at the episode's last step.
-METRICS = {"success": "success once", "success_at_end": "success at the end"}
+METRICS = ("success", "success_at_end")
 
 ABLATION_OPTIONS = ("prior", "sample_matching", "condition", "mcmc_steps", "steps", "eta",
                     "normalise_weights", "particles")
@@ -93,6 +93,8 @@ class Results:
              metric: str = "success") -> Stat:
         """``variation``: an evaluation scene by name; default: the suite's first. ``metric``:
         a key of :data:`METRICS`; a cell without it (stopped at success) counts as missing."""
+        if metric not in METRICS:
+            raise ValueError(f"unknown metric {metric!r}; allowed: {', '.join(METRICS)}")
         variation = variation or self.variations[0]
         episodes = self.episodes if metric == "success" else self.at_end
         rows = self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
