@@ -32,8 +32,8 @@ def main() -> None:
     spec = get_task(args.task)
     demos = get_demos(spec, args.demos, 0)
     frame = spec.skills[args.skill].frames[-1]
-    samples = stream_samples(demos.demos, args.skill, frame)
     cfg = StreamConfig(net=NetConfig(kind=args.kind))
+    samples = stream_samples(demos.demos, args.skill, frame, cfg.horizon)
     train = dataclasses.replace(TrainConfig(), steps=args.steps)
     untrained = build_stream(samples, cfg, frame=frame, skill=args.skill, task=spec.name)
     params = sum(p.numel() for p in untrained.parameters())

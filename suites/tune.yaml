@@ -4,7 +4,8 @@
 name: tune
 description: >-
   The inference-option grid (eta and mcmc_steps of flow + MCMC, the Euler steps of flow
-  composition, particles of particle weighting) on validation seeds.
+  composition, of the ensemble and of a single stream, particles of particle weighting)
+  on validation seeds.
 tasks: [PickCube, StackCube]
 demos: [10]
 seeds: [0]
@@ -22,6 +23,14 @@ methods:
       particles: [4, 8, 16]
     composer: flow
     weighting: particle_2d
+  # The Euler steps are one default for every method: the ensemble and a single stream too.
+  - grid:
+      steps: [5, 10]
+    composer: ensemble
+    weighting: exponential
+  - grid:
+      steps: [5, 10]
+    baseline: object_frame
 eval:
   episodes: 20
   split: val

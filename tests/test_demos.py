@@ -12,6 +12,7 @@ import msgbench.geometry as g
 from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import DemoFileError, load_demo_set
 from msgbench.data.skills import segment_by_gripper, spans
+from msgbench.policy.api import HORIZON
 from msgbench.policy.replay import DemoReplayPolicy
 from msgbench.tasks.env import make_env
 from msgbench.tasks.recording import get_demos
@@ -140,7 +141,7 @@ def test_gripper_skill_source_relabels_demos(pick_demos, demo_cache):
 
 
 def test_local_dataset_inverts_to_world(pick_demos):
-    samples = stream_samples(pick_demos.demos, skill=1, frame="cube", horizon=16)
+    samples = stream_samples(pick_demos.demos, skill=1, frame="cube", horizon=HORIZON)
     d0 = pick_demos.demos[0]
     start = spans(d0.skill)[1][0]
     assert torch.allclose(samples.frame[0], torch.as_tensor(d0.frames["cube"][start]))
@@ -148,7 +149,7 @@ def test_local_dataset_inverts_to_world(pick_demos):
     first = world[samples.demo == 0][0]
     assert torch.allclose(first[:, :3], torch.as_tensor(d0.target_pose[start:start + 16, :3]), atol=1e-9)
     assert samples.progress.max() == 1.0 and samples.progress.min() > 0
-    every = stream_samples(pick_demos.demos, skill=1, frame="cube", rule="every_chunk")
+    every = stream_samples(pick_demos.demos, skill=1, frame="cube", horizon=HORIZON, rule="every_chunk")
     assert not torch.allclose(every.frame, samples.frame)  # the grasped cube moves
 
 

@@ -33,7 +33,7 @@ def object_streams(five_demos, demo_cache):
 
 def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(five_demos, object_streams):
     model = object_streams[0]  # skill 0 (reach and grasp) in the cube frame
-    samples = stream_samples(five_demos.demos, 0, "cube")
+    samples = stream_samples(five_demos.demos, 0, "cube", model.cfg.horizon)
     untrained = build_stream(samples, model.cfg, frame="cube", skill=0, task="PickCube")
     assert flow_loss(model, samples) < 0.5 * flow_loss(untrained, samples)
     z1, heads = model.sample(samples.obs, samples.gripper_now, steps=10,

@@ -64,7 +64,7 @@ def held_frames(demo: Demo, names: list[str], step: int, skill_start: int, rule:
     return out
 
 
-def stream_samples(demos: list[Demo], skill: int, frame: str, horizon: int = 16,
+def stream_samples(demos: list[Demo], skill: int, frame: str, horizon: int,
                    rule: str = "skill_start", context: tuple[str, ...] = ()) -> StreamSamples:
     """Every action of skill ``skill`` in every demo, as a sample in ``frame``.
 

@@ -8,6 +8,7 @@ from typing import Protocol
 
 import torch
 
+HORIZON = 16  # T_p: elements of each predicted chunk (DESIGN.md)
 EXEC_HORIZON = 8  # T_a: elements of each chunk the rollout executes before the next call (DESIGN.md)
 
 

@@ -7,7 +7,7 @@ import torch
 
 from msgbench.data.demos import Demo
 from msgbench.data.skills import progress, spans
-from msgbench.policy.api import EXEC_HORIZON, Chunk, episode_rows
+from msgbench.policy.api import EXEC_HORIZON, HORIZON, Chunk, episode_rows
 
 
 class DemoReplayPolicy:
@@ -19,7 +19,7 @@ class DemoReplayPolicy:
     of a batch keeps its own place in the demo.
     """
 
-    def __init__(self, demo: Demo, horizon: int = 16, exec_horizon: int = EXEC_HORIZON):
+    def __init__(self, demo: Demo, horizon: int = HORIZON, exec_horizon: int = EXEC_HORIZON):
         self.demo, self.horizon, self.exec_horizon = demo, horizon, exec_horizon
         self.progress = progress(demo.skill)
         self.spans = spans(demo.skill)

@@ -15,6 +15,7 @@ from torch import nn
 
 import msgbench.geometry as g
 from msgbench.policy import rng
+from msgbench.policy.api import HORIZON
 from msgbench.policy.flow import integrate, join, split
 from msgbench.policy.network import NetConfig, build_network
 from msgbench.policy.priors import MixtureData, PriorConfig, sample_prior
@@ -40,7 +41,7 @@ class StreamConfig:
         frame_rule: how frame poses are read (skill_start | every_chunk).
     """
 
-    horizon: int = 16
+    horizon: int = HORIZON
     net: NetConfig = NetConfig()
     prior: PriorConfig = PriorConfig()
     logvar_dims: int = 6
