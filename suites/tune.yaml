@@ -13,6 +13,7 @@ methods:
   - grid:
       eta: [0.003, 0.01, 0.03, 0.1]
       mcmc_steps: [1, 3]
+      steps: [5, 10]
     composer: mcmc
     weighting: exponential
   - grid:
