@@ -392,7 +392,9 @@ def list_methods(json_out: bool = JSON_LIST) -> None:
     table.add_row("baseline", ", ".join(BASELINES))
     table.add_row("composer", ", ".join(COMPOSERS))
     table.add_row("weighting", ", ".join(WEIGHTINGS))
-    table.add_row("options", "; ".join(f"{k} (default {v})" for k, v in options.items()))
+    # an option whose default depends on the method (None) says so in its description
+    table.add_row("options", "; ".join(f"{k} (default {v})" if v is not None
+                                       else f"{k} ({Method.model_fields[k].description})" for k, v in options.items()))
     table.add_row("shorthand", "object_frame, msg:flow:exponential, or grid: {composer: [...], weighting: [...]}")
     make_console().print(table)
 

@@ -1,6 +1,8 @@
 import subprocess
 import sys
 
+from msgbench.compose.config import MCMC_STEPS
+
 
 def test_help_lists_commands():
     proc = subprocess.run(
@@ -45,7 +47,7 @@ def test_list_commands_print_json():
     assert peg["skills"] == [{"name": "grasp", "frames": ["EE", "peg"]}, {"name": "insert", "frames": ["peg", "hole"]}]
     methods = json.loads(_cli("list", "methods", "--json"))
     assert "object_frame" in methods["baselines"] and "mcmc" in methods["composers"]
-    assert "exponential" in methods["weightings"] and methods["options"]["mcmc_steps"] == 3
+    assert "exponential" in methods["weightings"] and methods["options"]["mcmc_steps"] == MCMC_STEPS
     suites = {s["name"]: s for s in json.loads(_cli("list", "suites", "--json"))}
     assert suites["ci"]["file"] == "suites/ci.yaml" and suites["ci"]["cells"] == 4 and suites["ci"]["error"] is None
 

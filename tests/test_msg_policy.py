@@ -8,6 +8,7 @@ import torch
 import msgbench.geometry as g
 from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
+from msgbench.policy.flow import STEPS
 from msgbench.policy.network import NetConfig
 from msgbench.policy.priors import PriorConfig
 from msgbench.policy.stream import StreamConfig
@@ -141,7 +142,7 @@ def test_diagnostics_of_a_batch_in_two_skills():
     both = policy.predict(ee.expand(2, 7), two, torch.ones(2, dtype=DT), skill=torch.tensor([1, 0])).diagnostics
     assert both.stream_samples.shape == (2, 2, 16, 7) and both.weights.shape == (2, 2, 7)
     assert bool(both.stream_samples[0].isnan().all()) and bool(both.weights[0].isnan().all())
-    assert both.nfe == 11 and both.particles is None
+    assert both.nfe == STEPS + 1 and both.particles is None  # the Euler steps and the final heads
     policy.reset([0, 1])
     alone = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]), envs=torch.tensor([1]))
     assert torch.equal(both.rows(slice(1, 2)).stream_samples, alone.diagnostics.stream_samples)

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from msgbench.policy.flow import STEPS
 from msgbench.run import rates
 from msgbench.run.status import work_left
 from msgbench.suite.loader import load_suite
@@ -20,7 +21,8 @@ def test_estimate_adds_up_the_measured_rates(tmp_path):
     suite = load_suite(SMOKE)  # 2 tasks, 5 demos, 1 seed, 4 methods, 10 episodes, 800 steps
     model = suite.model
     classes = {rates.policy_class(m, model) for m in suite.methods}
-    assert classes == {"single ode10 net32x64", "ensemble K1 ode10 net32x64", "ensemble K8 ode10 net32x64"}
+    assert classes == {f"single ode{STEPS} net32x64", f"ensemble K1 ode{STEPS} net32x64",
+                       f"ensemble K8 ode{STEPS} net32x64"}
     measured = dict(
         env_steps_per_s={"PickCube": 200.0, "StackCube": 100.0},
         steps_per_episode={"PickCube": 80.0, "StackCube": 120.0},
@@ -53,7 +55,7 @@ def test_rates_not_measured_are_named_not_guessed(tmp_path):
     est = work_left(suite, tmp_path / "results", cache=cache, workers=2)["estimate"]
     assert "env steps/s for StackCube" in est["missing"]
     assert "env steps/s for PickCube" not in est["missing"]
-    assert "policy seconds per call for 'ensemble K8 ode10 net32x64'" in est["missing"]
+    assert f"policy seconds per call for 'ensemble K8 ode{STEPS} net32x64'" in est["missing"]
     assert "training seconds per step for net32x64 h16 batch128" in est["missing"]
     assert est["stages"]["evaluation"] == 0.0  # no cell has all its rates
     lines = rates.describe(est)

@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from msgbench.cli import app
 from msgbench.suite import SuiteError, load_suite
 from msgbench.suite.plan import make_plan
+from msgbench.suite.schema import Method
 
 GOOD = """\
 name: t
@@ -189,7 +190,8 @@ def test_shipped_suites_expand_to_the_paper_tables():
 
 
 def test_a_method_builds_the_compose_config_with_the_same_names_and_defaults():
-    from msgbench.compose.config import DEFAULT_PARTICLES, ComposeConfig
+    from msgbench.compose.config import CORRECTOR_STEPS, DEFAULT_PARTICLES, ComposeConfig
+    from msgbench.policy.flow import STEPS
     from msgbench.policy.stream import StreamConfig
     from msgbench.suite.plan import stream_config
 
@@ -203,8 +205,10 @@ def test_a_method_builds_the_compose_config_with_the_same_names_and_defaults():
     assert particle.particles == DEFAULT_PARTICLES and plain.particles == 1
     assert stream_config(suite, suite.methods[3]).condition is False
     assert stream_config(suite, suite.methods[1]).condition is StreamConfig().condition
-    for option in ("steps", "sample_matching", "mcmc_steps", "eta", "normalise_weights"):  # one name, one default
+    for option in ("sample_matching", "mcmc_steps", "eta", "normalise_weights"):  # one name, one default
         assert getattr(suite.methods[1], option) == getattr(ComposeConfig(), option), option
+    assert suite.methods[1].resolved_steps == ComposeConfig("ensemble").steps == STEPS
+    assert Method(composer="mcmc", weighting="linear").resolved_steps == ComposeConfig("mcmc").steps == CORRECTOR_STEPS
     with pytest.raises(ValueError, match="composes nothing"):
         suite.methods[0].compose_config()
 
@@ -240,8 +244,26 @@ def test_cell_keys_are_stable_and_sensitive_to_exactly_their_options(tmp_path):
     # episodes, split, seeds, demo count and composition options each change the cell
     for change in ("eval: {episodes: 9}\n", "eval: {split: val}\n", "seeds: [3]\n"):
         assert {c.key for c in _one(base + change, tmp_path)}.isdisjoint({c.key for c in a}), change
-    odes = _one(base.replace("name: mine", "name: mine, steps: 5"), tmp_path)
+    odes = _one(base.replace("name: mine", "name: mine, steps: 7"), tmp_path)
     assert odes[2].key != a[2].key and odes[0].key == a[0].key
+
+
+def test_a_default_written_out_and_options_a_method_never_reads_change_no_key(tmp_path):
+    from msgbench.compose.config import CORRECTOR_STEPS
+    from msgbench.policy.flow import STEPS
+
+    def key(method: str) -> str:
+        return _one(GOOD + f"  - {method}\n", tmp_path)[2].key
+
+    flow, mcmc = "{composer: flow, weighting: linear", "{composer: mcmc, weighting: linear"
+    assert key(flow + "}") == key(flow + f", steps: {STEPS}}}") != key(flow + f", steps: {STEPS + 1}}}")
+    assert key(mcmc + "}") == key(mcmc + f", steps: {CORRECTOR_STEPS}}}") != key(mcmc + f", steps: {STEPS}}}")
+    # flow reads neither eta nor mcmc_steps, a baseline no composition option; mcmc reads both
+    assert key(flow + "}") == key(flow + ", eta: 0.5, mcmc_steps: 7}")
+    assert key("{baseline: acpl}") == key("{baseline: acpl, eta: 0.5, sample_matching: false}")
+    assert key(mcmc + "}") != key(mcmc + ", eta: 0.5}") != key(mcmc + ", eta: 0.5, mcmc_steps: 7}")
+    matched = "{composer: mcmc_matched_steps, weighting: linear"
+    assert key(matched + "}") == key(matched + ", eta: 0.5}") != key(matched + ", mcmc_steps: 7}")
 
 
 def test_stream_keys_change_with_training_options_only(tmp_path):

@@ -28,6 +28,8 @@ def test_the_tuning_grid_groups_by_the_options_it_tunes():
     suite = load_suite(ROOT / "suites" / "tune.yaml")
     assert suite.eval.split == "val"
     groups = _tune_module().grid_groups(list(suite.methods))
-    assert [len(g) for g in groups] == [8, 3, 3]  # eta x mcmc_steps, ode_steps, particles
-    assert groups[0][0] == "msg:mcmc:exponential+mcmc_steps=1+eta=0.003"
+    # eta x mcmc_steps x steps (MCMC); steps (flow); particles; steps (ensemble); steps (a single stream)
+    assert [len(g) for g in groups] == [16, 3, 3, 2, 2]
+    assert all(m.startswith("msg:mcmc:exponential") for m in groups[0])
+    assert all(m.startswith("object_frame") for m in groups[-1])
     assert all(len(set(g)) == len(g) for g in groups)

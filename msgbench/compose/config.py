@@ -15,7 +15,19 @@ from msgbench.compose.weights import WEIGHTINGS
 from msgbench.policy.flow import STEPS
 
 COMPOSERS = ("ensemble", "flow", "mcmc", "mcmc_matched_steps")
-DEFAULT_PARTICLES = 16  # K under a particle weighting that does not say (DESIGN.md, "Weightings")
+
+# The inference defaults are the best points of benchmarks/tune.py on validation seeds
+# (docs/tuning/tune.json: PickCube and StackCube, 20 episodes each; every point is there).
+DEFAULT_PARTICLES = 8  # K under a particle weighting that does not say: best of 4, 8, 16
+CORRECTOR_STEPS = 10  # Euler steps under the corrector: best of 5, 10 jointly with mcmc_steps and eta
+MCMC_STEPS = 1  # corrector steps per flow time: best of 1, 3
+ETA = 0.03  # corrector step factor: best of 0.003, 0.01, 0.03, 0.1 (0.1 fails at 10 steps)
+
+
+def default_steps(composer: str | None) -> int:
+    """Euler steps where a method does not say: CORRECTOR_STEPS under mcmc (and under
+    mcmc_matched_steps, its ablation with the same count of flow steps), else STEPS."""
+    return CORRECTOR_STEPS if composer in ("mcmc", "mcmc_matched_steps") else STEPS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,7 +39,7 @@ class ComposeConfig:
         weighting: one of ``weights.WEIGHTINGS`` (``compose()`` also takes a Weighting or
             fixed weights in its own argument, which then wins).
         normalise_weights: False gives the plain score sum (the true product) under MCMC.
-        steps: Euler steps of the flow (N).
+        steps: Euler steps of the flow (N); None: :func:`default_steps` of the composer.
         particles: K samples per call, batched in every stream evaluation; None:
             :data:`DEFAULT_PARTICLES` under a particle weighting, else 1.
         sample_matching: one world z0 mapped into every frame (True), or independent
@@ -43,11 +55,11 @@ class ComposeConfig:
     composer: str = "flow"
     weighting: str = "exponential"
     normalise_weights: bool = True
-    steps: int = STEPS
+    steps: int | None = None
     particles: int | None = None
     sample_matching: bool = True
-    mcmc_steps: int = 3
-    eta: float = 0.01
+    mcmc_steps: int = MCMC_STEPS
+    eta: float = ETA
     data_scale: tuple[float, float, float] | None = None
     final_heads: bool = True
     keep_states: bool = False
@@ -60,6 +72,8 @@ class ComposeConfig:
         particle = self.weighting.startswith("particle")
         if self.particles is None:
             object.__setattr__(self, "particles", DEFAULT_PARTICLES if particle else 1)
+        if self.steps is None:
+            object.__setattr__(self, "steps", default_steps(self.composer))
         if not isinstance(self.steps, int) or self.steps < 1:
             raise ValueError(f"steps must be a positive int, got {self.steps!r}")
         if not isinstance(self.particles, int) or self.particles < 1:

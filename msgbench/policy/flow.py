@@ -16,7 +16,10 @@ import msgbench.geometry as g
 
 STATE_DIM = 8
 VEL_DIM = 7
-STEPS = 10  # Euler steps from prior to data, unless a suite or policy says otherwise
+# Euler steps from prior to data, unless a suite or policy says otherwise: the best of 5, 10
+# and 20 on validation seeds for a single stream, the ensemble and flow composition
+# (benchmarks/tune.py, docs/tuning/tune.json). Under a corrector see compose.config.
+STEPS = 5
 
 
 def split(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -57,11 +57,11 @@ def policy_class(method, model) -> str:
     """What a policy call's cost depends on (not the weighting, not the label)."""
     dims = "x".join(map(str, model.down_dims))
     if not method.is_msg:
-        return f"single ode{method.steps} net{dims}"
+        return f"single ode{method.resolved_steps} net{dims}"
     corrector = f" mcmc{method.mcmc_steps}" if method.composer == "mcmc" else ""
     matched = f" x{method.mcmc_steps + 1}" if method.composer == "mcmc_matched_steps" else ""
     family = "ensemble" if method.composer == "ensemble" else "flow"
-    return f"{family}{corrector}{matched} K{method.compose_config().particles} ode{method.steps} net{dims}"
+    return f"{family}{corrector}{matched} K{method.compose_config().particles} ode{method.resolved_steps} net{dims}"
 
 
 def train_class(cfg, train) -> str:

@@ -91,7 +91,7 @@ def build_policy(cell: Cell, streams, demos):
     """The cell's policy over loaded streams (per skill, frame order)."""
     m = cell.method
     if not m.is_msg:
-        return SingleStreamPolicy([s[0] for s in streams], steps=m.steps, seed=cell.seed)
+        return SingleStreamPolicy([s[0] for s in streams], steps=m.resolved_steps, seed=cell.seed)
     cfg = m.compose_config()
     starts = None
     if cfg.particles > 1:  # particles' virtual poses are drawn from the demos' EE start poses

@@ -115,9 +115,13 @@ class Cell:
     def identity(self) -> dict[str, Any]:
         """Exactly what changes the cell's results (not its label, not its traces), with the
         evaluation code's version (``versions.EVAL_VERSION``). Options at their defaults that
-        came later (frames, variation) stay out, and renamed options keep the name they were
+        came later (frames, variation) and options the method never reads stay out, and
+        renamed options keep the name they were
         first keyed under (``KEY_NAMES``), so earlier keys hold."""
-        method = {KEY_NAMES.get(k, k): v for k, v in self.method.model_dump(exclude={"name"}).items()}
+        # Options the method never reads stay out, so a change of their defaults keeps its key.
+        dump = self.method.model_dump(exclude={"name", *self.method.unused_options})
+        method = {KEY_NAMES.get(k, k): v for k, v in dump.items()}
+        method[KEY_NAMES["steps"]] = self.method.resolved_steps  # the default and the same number given: one cell
         if method["frames"] == "sim":
             del method["frames"]
         out = dict(code=versions.EVAL_VERSION, task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
@@ -137,7 +141,8 @@ class Cell:
                     method=m.label(), kind="msg" if m.is_msg else "baseline",
                     baseline=m.baseline, composer=m.composer, weighting=m.weighting,
                     particles=m.compose_config().particles if m.is_msg else 1,
-                    options=m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
+                    options={**m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
+                             "steps": m.resolved_steps},
                     eval=self.eval, eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
                     demo_key=self.demos.key, variation=self.variation, variation_options=self.variation_options,
                     frames=m.frames)

@@ -13,10 +13,11 @@ from typing import Any, Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from msgbench.compose.config import COMPOSERS, DEFAULT_PARTICLES, ComposeConfig
+from msgbench.compose.config import COMPOSERS, CORRECTOR_STEPS, DEFAULT_PARTICLES, ComposeConfig, default_steps
 from msgbench.compose.weights import WEIGHTINGS
 from msgbench.policy.api import EXEC_HORIZON
 from msgbench.policy.baselines import BASELINES
+from msgbench.policy.flow import STEPS
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
@@ -86,7 +87,8 @@ class Method(Strict):
     mcmc_steps: int = Field(COMPOSE.mcmc_steps, ge=0)
     particles: int | None = Field(None, ge=1, description=f"K; default {DEFAULT_PARTICLES} for particle "
                                   "weightings, else 1")
-    steps: int = Field(COMPOSE.steps, ge=1, description="Euler steps of the flow")
+    steps: int | None = Field(None, ge=1, description=f"Euler steps of the flow; default {STEPS}, "
+                              f"{CORRECTOR_STEPS} under mcmc and mcmc_matched_steps")
     eta: float = Field(COMPOSE.eta, gt=0)
     normalise_weights: bool = COMPOSE.normalise_weights
     frames: Literal["sim", "sift", "dino"] = Field(
@@ -120,6 +122,19 @@ class Method(Strict):
     def is_msg(self) -> bool:
         return self.composer is not None
 
+    @property
+    def unused_options(self) -> set[str]:
+        """Options this method never reads: a baseline composes nothing, only mcmc takes eta,
+        and only the corrector and its matched-steps ablation take mcmc_steps."""
+        if not self.is_msg:
+            return {"sample_matching", "mcmc_steps", "eta", "normalise_weights"}
+        return {"mcmc": set(), "mcmc_matched_steps": {"eta"}}.get(self.composer, {"mcmc_steps", "eta"})
+
+    @property
+    def resolved_steps(self) -> int:
+        """The Euler steps this method integrates: given, or its composer's default."""
+        return default_steps(self.composer) if self.steps is None else self.steps
+
     def compose_config(self) -> ComposeConfig:
         """The ComposeConfig of an MSG method (defaults resolved there: particles, ...)."""
         if not self.is_msg:
@@ -134,11 +149,13 @@ class Method(Strict):
             return self.name
         base = self.baseline if self.baseline else f"msg:{self.composer}:{self.weighting}"
         defaults = Method(baseline="global") if self.baseline else Method(composer="flow", weighting="constant")
-        skip = {"name", "baseline", "composer", "weighting", "particles"}
+        skip = {"name", "baseline", "composer", "weighting", "particles", "steps"}
         if self.baseline:
-            skip |= {"sample_matching", "mcmc_steps", "eta", "normalise_weights"}
+            skip |= self.unused_options
         extras = [f"{f}={getattr(self, f)}" for f in type(self).model_fields
                   if f not in skip and getattr(self, f) != getattr(defaults, f)]
+        if self.resolved_steps != default_steps(self.composer):  # as particles: shown where not the default
+            extras.append(f"steps={self.resolved_steps}")
         if self.is_msg:
             k = self.compose_config().particles
             if k != defaults.compose_config().particles and not (self.weighting.startswith("particle")
