@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 
 from msgbench.checksum import verify_folder
+from msgbench.policy.flow import STEPS
 from msgbench.results import read_events
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
@@ -146,8 +147,9 @@ def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp
     assert rates["train_step_s"]["net32x64 h16 batch64"] > 0
     if any(e["event"] == "demos_recorded" for e in ci_run["after"]):
         assert rates["demo_s"]["PickCube"] > 0  # (the session's demo cache may hold them already)
-    assert set(rates["policy"]) == {"single ode10 net32x64", "ensemble K1 ode10 net32x64", "flow K1 ode10 net32x64",
-                                    "ensemble K4 ode10 net32x64"}
+    n = STEPS  # the ci suite's methods integrate the default Euler steps
+    assert set(rates["policy"]) == {f"single ode{n} net32x64", f"ensemble K1 ode{n} net32x64",
+                                    f"flow K1 ode{n} net32x64", f"ensemble K4 ode{n} net32x64"}
     assert all(set(t) == {"2"} for t in rates["policy"].values())  # a cell's 2 episodes ran as one batch
     # a fresh results folder: every cell to run, each rate measured, nothing named missing
     proc = _run(["validate", "suites/ci.yaml", "--results", str(tmp_path), "--json", "--workers", "1"], ci_run["cache"])
