@@ -115,10 +115,9 @@ class Cell:
     def identity(self) -> dict[str, Any]:
         """Exactly what changes the cell's results (not its label, not its traces), with the
         evaluation code's version (``versions.EVAL_VERSION``). Options at their defaults that
-        came later (frames, variation) and options the method never reads stay out, and
-        renamed options keep the name they were
+        came later (frames, variation) stay out, and so do options the method never reads
+        (a change of their defaults keeps its key); renamed options keep the name they were
         first keyed under (``KEY_NAMES``), so earlier keys hold."""
-        # Options the method never reads stay out, so a change of their defaults keeps its key.
         dump = self.method.model_dump(exclude={"name", *self.method.unused_options})
         method = {KEY_NAMES.get(k, k): v for k, v in dump.items()}
         method[KEY_NAMES["steps"]] = self.method.resolved_steps  # the default and the same number given: one cell
