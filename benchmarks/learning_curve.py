@@ -30,10 +30,9 @@ from pathlib import Path
 
 import torch
 
-import msgbench.geometry as g
-from msgbench.data.dataset import stream_samples
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams
+from msgbench.policy.chunk_error import chunk_errors
 from msgbench.policy.network import NetConfig
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
@@ -61,17 +60,11 @@ def parse_budget(text: str) -> tuple[tuple[int, ...], str, int]:
                                          "for example 32x64:cosine:2000") from None
 
 
-@torch.no_grad()
 def chunk_error(model, demos, skill: int, seed: int = 0) -> dict[str, float]:
-    """Mean position (mm) and rotation (deg) error of one sampled chunk per demo step."""
-    s = stream_samples(demos, skill, model.frame, model.cfg.horizon, model.cfg.frame_rule, model.cfg.context)
-    z1, _ = model.sample(s.obs.to(EVAL_DTYPE), s.gripper_now.to(EVAL_DTYPE), steps=10,
-                         context=s.context.to(EVAL_DTYPE) if model.cfg.context else None,
-                         generator=torch.Generator().manual_seed(seed))
-    local, _ = model.to_local_poses(z1)
-    pos = (local[..., :3] - s.chunk[..., :3]).norm(dim=-1).mean()
-    rot = g.quat_angle(s.chunk[..., 3:], local[..., 3:]).mean()
-    return dict(pos_mm=1000 * float(pos), rot_deg=math.degrees(float(rot)), samples=len(s))
+    """Mean position (mm) and rotation (deg) error of one sampled chunk per demo step
+    (10 Euler steps: the protocol of the curve's recorded rows)."""
+    e = chunk_errors(model, demos, skill, steps=10, seed=seed)
+    return dict(pos_mm=1000 * float(e.pos.mean()), rot_deg=math.degrees(float(e.rot.mean())), samples=len(e))
 
 
 def measure(spec, demos, held_out, width, schedule, steps, episodes: int) -> dict:

@@ -5,6 +5,7 @@ import torch
 
 from msgbench.data.dataset import stream_samples
 from msgbench.policy.baselines import baseline_streams
+from msgbench.policy.chunk_error import chunk_errors
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
 from msgbench.policy.stream import StreamConfig
@@ -38,9 +39,11 @@ def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(five_demos, ob
     assert flow_loss(model, samples) < 0.5 * flow_loss(untrained, samples)
     z1, heads = model.sample(samples.obs, samples.gripper_now, steps=10,
                              generator=torch.Generator().manual_seed(0))
-    poses, grip = model.to_local_poses(z1)
-    pos_err = (poses[..., :3] - samples.chunk[..., :3]).norm(dim=-1)
-    assert float(pos_err.mean()) < 0.02, float(pos_err.mean())  # metres, at the training states
+    _, grip = model.to_local_poses(z1)
+    err, err_untrained = (chunk_errors(m, five_demos.demos, 0, steps=10) for m in (model, untrained))
+    assert len(err) == len(samples) and 0 <= float(err.progress.min()) <= float(err.progress.max()) <= 1
+    assert float(err.pos.mean()) < 0.02, float(err.pos.mean())  # metres, at the training states
+    assert float(err_untrained.pos.mean()) > 3 * float(err.pos.mean())
     executed = torch.where(grip >= 0, 1.0, -1.0).to(grip.dtype)  # the policy executes the sign
     assert float((executed == samples.gripper).double().mean()) > 0.9
     assert float((heads.progress - samples.progress).abs().mean()) < 0.15
