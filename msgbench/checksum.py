@@ -97,7 +97,7 @@ def seal(files: Mapping[str, bytes]) -> dict[str, bytes]:
 
 @_timed
 def verify_files(files: Mapping[str, bytes], where: Path | str, fix: str) -> None:
-    """Check a folder's files held in memory (as :func:`msgbench.run.artefacts.pack_folder`
+    """Check a folder's files held in memory (as :func:`read_folder`
     gives them) against the ``SHA256SUMS`` among them. ``where`` names the folder in
     messages; ``fix`` says what to do.
 
@@ -119,12 +119,17 @@ def verify_files(files: Mapping[str, bytes], where: Path | str, fix: str) -> Non
         raise ChecksumError(f"{where / extra[0]}: not listed in {where / SUMS_NAME}; {fix}")
 
 
+def read_folder(path: Path) -> dict[str, bytes]:
+    """Every file under ``path`` (at any depth), by its relative path, in sorted order: a
+    folder artefact as it is sealed, verified and sent."""
+    path = Path(path)
+    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
+
+
 @_timed
 def verify_folder(path: Path, fix: str) -> None:
     """Check every file of the folder ``path`` against its ``SHA256SUMS``."""
-    path = Path(path)
-    files = {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
-    verify_files(files, path, fix)
+    verify_files(read_folder(path), Path(path), fix)
 
 
 def sealing_folder(path: Path, levels: int = 4) -> Path | None:

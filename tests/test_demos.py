@@ -101,7 +101,7 @@ def test_corrupt_demo_set_gives_a_clear_error(pick_demos, tmp_path, damage):
 
 def test_node_copy_of_demos_is_replaced_unless_it_is_the_one_sent(pick_demos, tmp_path, monkeypatch):
     """A worker's node-local copy is used only while it matches the bytes sent to it."""
-    from msgbench.run.artefacts import pack_folder
+    from msgbench.checksum import read_folder
     from msgbench.run.stages import local_demos
     from msgbench.suite.plan import DemoJob
     from msgbench.suite.schema import TaskEntry
@@ -109,7 +109,7 @@ def test_node_copy_of_demos_is_replaced_unless_it_is_the_one_sent(pick_demos, tm
     monkeypatch.setenv("MSGBENCH_NODE_CACHE", str(tmp_path / "node"))
     job = DemoJob(TaskEntry(name="PickCube"), 3, 0)
     assert job.key == pick_demos.key
-    files = pack_folder(pick_demos.path)
+    files = read_folder(pick_demos.path)
     node = job.path(tmp_path / "node")
     assert local_demos(job, files).path == node
     h5 = node / "trajectories.h5"

@@ -20,7 +20,7 @@ import numpy as np
 
 from msgbench import versions
 from msgbench.cache import content_key
-from msgbench.checksum import SUMS_NAME, ChecksumError, sha256_file, sums_text, verify_folder
+from msgbench.checksum import SUMS_NAME, ChecksumError, read_folder, sha256_file, sums_text, verify_folder
 from msgbench.data.skills import segment_by_gripper
 
 FORMAT_VERSION = 2  # 2: SHA256SUMS beside the manifest
@@ -117,8 +117,7 @@ def write_manifest(folder: Path, meta: dict[str, Any]) -> dict[str, Any]:
 
 def seal_folder(path: Path) -> None:
     """Write the folder's ``SHA256SUMS`` (of every other file in it)."""
-    files = {str(f.relative_to(path)): f.read_bytes() for f in sorted(Path(path).rglob("*")) if f.is_file()}
-    (Path(path) / SUMS_NAME).write_bytes(sums_text(files))
+    (Path(path) / SUMS_NAME).write_bytes(sums_text(read_folder(path)))
 
 
 SKILL_SOURCES = ("expert", "gripper")

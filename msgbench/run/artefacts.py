@@ -20,11 +20,6 @@ from msgbench.checksum import SUMS_NAME, ChecksumError, verify_blob, verify_file
 Files = dict[str, bytes]  # relative path -> contents
 
 
-def pack_folder(path: Path) -> Files:
-    path = Path(path)
-    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
-
-
 def write_folder(files: Files, dest: Path) -> Path:
     """Write ``files`` as the folder ``dest``, atomically (a reader never sees half of it)."""
     with atomic_folder(dest) as tmp:

@@ -25,13 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from msgbench.atomic import write_file
-from msgbench.checksum import ChecksumError, spent, verify_files
+from msgbench.checksum import ChecksumError, read_folder, spent, verify_files
 from msgbench.data.demos import load_demo_set
 from msgbench.policy.checkpoint_header import CheckpointError, verify_checkpoint
 from msgbench.provenance import git_state, machine, packages, provenance
 from msgbench.results import CORRUPT, DONE, RETRY_EVENT, cell_dir, cell_status, collect_table, verify_cell
 from msgbench.run import rates, stages
-from msgbench.run.artefacts import pack_folder, write_folder
+from msgbench.run.artefacts import write_folder
 from msgbench.run.progress import PlainProgress
 from msgbench.run.results import EventLog, write_cell, write_failure
 from msgbench.run.stages import evaluate_cell, n_samples
@@ -111,7 +111,7 @@ class _Driver:
             job = self.plan.demo_jobs[key]
             path = job.path(self.cache)
             if (path / "manifest.json").is_file():
-                files = pack_folder(path)
+                files = read_folder(path)
                 try:
                     verify_files(files, path, "it is recorded again")
                 except ChecksumError as e:

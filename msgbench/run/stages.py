@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from msgbench.checksum import read_folder
 from msgbench.compose.policy import MSGPolicy
 from msgbench.data.dataset import stream_samples
 from msgbench.data.demos import load_demo_set
@@ -31,7 +32,6 @@ from msgbench.run.artefacts import (
     local_file,
     local_folder,
     node_cache,
-    pack_folder,
 )
 from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
 from msgbench.tasks.batch import as_batch
@@ -70,7 +70,7 @@ def record_demos(job: DemoJob, threads: int = 1) -> Files:
     _threads(threads)
     with tempfile.TemporaryDirectory(prefix="msgbench-demos-") as root:
         ds = get_demos(task_spec(job.task), job.n, job.seed, root=Path(root))
-        return pack_folder(ds.path)
+        return read_folder(ds.path)
 
 
 def train_stream(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
@@ -108,7 +108,7 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files:
         record_episode(episode, spec, Path(root) / name, stream_labels=labels,
                        meta=dict(cell=cell.key, method=cell.method.label(), task=spec.name,
                                  train_seed=cell.seed, demos=cell.n_demos, variation=cell.variation))
-        return pack_folder(Path(root))
+        return read_folder(Path(root))
 
 
 def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
