@@ -32,7 +32,7 @@ import torch
 
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams
-from msgbench.policy.chunk_error import chunk_errors
+from msgbench.policy.chunk_error import HELD_OUT_SEED, chunk_errors
 from msgbench.policy.network import NetConfig
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
@@ -45,7 +45,6 @@ from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
 
-HELD_OUT_SEED = 7_000
 DEFAULT_BUDGETS = ["32x64:cosine:500", "32x64:cosine:1000", "32x64:cosine:2000", "32x64:cosine:4000",
                    "64x128:cosine:1000", "64x128:cosine:2000", "32x64:constant:2000"]
 

@@ -22,15 +22,13 @@ from pathlib import Path
 import torch
 
 from msgbench.compose.weights import SCHEDULES, schedule
-from msgbench.policy.chunk_error import chunk_errors
+from msgbench.policy.chunk_error import HELD_OUT_SEED, chunk_errors
 from msgbench.policy.flow import STEPS
 from msgbench.policy.store import load_stream
 from msgbench.run.stages import EVAL_DTYPE, n_samples
 from msgbench.suite.loader import load_suite
 from msgbench.suite.plan import make_plan, task_spec
 from msgbench.tasks.recording import get_demos
-
-HELD_OUT_SEED = 7_000  # the learning curve's held-out demos: the same files, already recorded
 
 
 def _roles(plan) -> dict[str, dict]:
@@ -50,11 +48,13 @@ def _roles(plan) -> dict[str, dict]:
 def measure(plan, bins: int, held_out_n: int) -> list[dict]:
     edges = torch.linspace(0, 1, bins + 1, dtype=torch.float64)
     centres = (edges[:-1] + edges[1:]) / 2
-    rows, held_out = [], {}
+    rows, held_out, train_demos = [], {}, {}
     for r in _roles(plan).values():
         job, cell = r["job"], r["cell"]
         spec = task_spec(cell.task)
-        demos = get_demos(spec, job.demos.n, job.demos.seed)
+        if job.demos.key not in train_demos:
+            train_demos[job.demos.key] = get_demos(spec, job.demos.n, job.demos.seed)
+        demos = train_demos[job.demos.key]
         path = job.path(n_samples(job, demos))
         if not path.exists():
             raise SystemExit(f"error: stream {job.choice} of {spec.name} seed {job.train.seed} is not in the "

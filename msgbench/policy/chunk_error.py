@@ -15,6 +15,8 @@ import msgbench.geometry as g
 from msgbench.data.dataset import stream_samples
 from msgbench.policy.stream import StreamModel
 
+HELD_OUT_SEED = 7_000  # demos held out for the chunk error: inside the validation range, past its episodes
+
 
 @dataclasses.dataclass(frozen=True)
 class ChunkErrors:
