@@ -219,6 +219,22 @@ def _overrides(tasks, seeds, episodes, batch=None) -> dict:
 RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites' results")
 
 
+def _run_command(suite: str, tasks, seeds, episodes, batch) -> str:
+    """The command that chose a run's cells, as a user would retype it (recorded in every
+    cell, so a report can say which command made its numbers). Where and how fast it ran
+    (--workers, --threads, --address, --results) leaves the numbers alone and is not part of it."""
+    import shlex
+
+    args = ["msgbench", "run", suite]
+    for flag, values in (("--tasks", tasks), ("--seeds", seeds)):
+        if values:
+            args += [flag, ",".join(_csv(values))]
+    for flag, value in (("--episodes", episodes), ("--batch", batch)):
+        if value:
+            args += [flag, str(value)]
+    return shlex.join(args)
+
+
 @app.command()
 def validate(
     suite: str = typer.Argument(..., help="suite file (suites/*.yaml) or suite name"),
@@ -299,7 +315,8 @@ def run(
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
-                           console=console, progress=progress)
+                           console=console, progress=progress,
+                           command=_run_command(suite, tasks, seeds, episodes, batch))
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/yellow]: finished artefacts are kept; rerun the same "
                       "command to resume")

@@ -96,6 +96,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
                 worker = (prov.get("worker") or {}).get("git") or {}
                 git = worker if worker.get("commit") else prov.get("git") or {}
                 rec["commit"], rec["dirty"] = git.get("commit"), git.get("dirty")
+                rec["command"] = prov.get("command")
                 if keys is None or rec["key"] in keys:
                     rows.append(rec)
                     seen.add(rec["key"])
@@ -106,7 +107,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
     cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
             "particles", "status",
             "episodes", "successes", "success", "ci95", "success_at_end", "mean_steps", "eval_seconds", "key", "error",
-            "commit", "dirty"]
+            "commit", "dirty", "command"]
     df = pd.DataFrame(rows)
     for c in cols:
         if c not in df:

@@ -78,3 +78,12 @@ def test_plain_progress_lines():
         for _ in range(3):
             p.advance("cells")
     assert lines[-1] == "[    90 s] finished: demos 1/1, streams 2/2 (1 failed), cells 4/4, 1 failed"
+
+
+def test_the_recorded_run_command_holds_what_chose_the_cells():
+    from msgbench.cli import _run_command
+
+    assert _run_command("suites/main.yaml", None, None, None, None) == "msgbench run suites/main.yaml"
+    assert (_run_command("suites/my suite.yaml", ["PickCube,StackCube", "PlugCharger"], ["0"], 30, 8)
+            == "msgbench run 'suites/my suite.yaml' --tasks PickCube,StackCube,PlugCharger --seeds 0"
+               " --episodes 30 --batch 8")

@@ -17,7 +17,7 @@ from msgbench.policy.checkpoint import CheckpointError, load_stream, read_metada
 from msgbench.policy.train import build_stream
 from msgbench.provenance import PACKAGES, SOURCE, provenance
 from msgbench.report.build import write_report
-from msgbench.report.tables import Results, commit_lines, provenance_warning
+from msgbench.report.tables import Results, command_lines, commit_lines, provenance_warning
 from msgbench.results import CORRUPT, DONE, cell_dir, cell_status
 from msgbench.run.artefacts import local_file, local_folder
 from msgbench.run.results import write_cell
@@ -113,8 +113,8 @@ def test_node_copy_of_a_folder_is_used_only_if_it_matches(tmp_path):
 
 
 # ------------------------------------------------------------------ cells and reports
-def _prov(commit: str, dirty: bool) -> dict:
-    return dict(git=dict(commit=commit, dirty=dirty), packages={}, machine={})
+def _prov(commit: str, dirty: bool, command: str | None = None) -> dict:
+    return dict(git=dict(commit=commit, dirty=dirty), packages={}, machine={}, command=command)
 
 
 @pytest.fixture
@@ -169,6 +169,19 @@ def test_report_names_its_commits_and_marks_mixed_tables(cells):
     text = md.read_text()
     assert "- code: commit" in text and "bbbbbbb+dirty" in text
     assert "**Mixed provenance**: this table's cells come from 2 commits and from a dirty tree" in text
+    assert "- run by: not recorded for 2 cells" in text
+
+
+def test_report_names_the_commands_that_ran_its_cells(cells):
+    suite, plan, suite_dir, root = cells
+    rows = [dict(episode=0, seed=10000, success=True, steps=10, wall_time=0.1, skill_timeouts=[])]
+    for cell, cmd in zip(plan.cells, ["msgbench run trust.yaml --seeds 0", "msgbench run trust.yaml"]):
+        write_cell(suite_dir, cell, dict(episodes=rows), 1.0, _prov("a" * 40, False, cmd))
+    assert command_lines(Results(plan, suite_dir)) == ["`msgbench run trust.yaml` (1 cell)",
+                                                       "`msgbench run trust.yaml --seeds 0` (1 cell)"]
+    write_cell(suite_dir, plan.cells[1], dict(episodes=rows), 1.0, _prov("a" * 40, False, None))
+    assert command_lines(Results(plan, suite_dir)) == ["`msgbench run trust.yaml --seeds 0` (1 cell)",
+                                                       "not recorded for 1 cell (run before commands were recorded)"]
 
 
 # ------------------------------------------------------------------ versions

@@ -177,6 +177,7 @@ def test_provenance_in_suite_json_and_metrics(ci_run):
         _check_provenance(p)
         assert p["worker"]["machine"]["cpu"] and p["worker"]["packages"]["torch"]  # where the episodes ran
         assert len(p["worker"]["git"]["commit"]) == 40  # and on what code
+        assert p["command"] == "msgbench run suites/ci.yaml"  # and which command chose it
         wall = p["wall"]
         assert wall["finished"] > wall["started"] and 0 < wall["eval_seconds"] <= wall["waited"] + 1
         assert wall["attempts"] == 1

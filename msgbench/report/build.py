@@ -17,6 +17,7 @@ from msgbench.report import plots
 from msgbench.report.tables import (
     Results,
     ablation_table,
+    command_lines,
     commit_lines,
     composer_weighting_table,
     frame_error_table,
@@ -67,6 +68,9 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         "where there are several. "
         "`*` marks an entry with failed or missing cells, `–` one with no finished cell.")
     intro += "\n- code: " + "; ".join(commit_lines(r))
+    commands = command_lines(r)
+    if commands:
+        intro += "\n- run by: " + "; ".join(commands)
     retries = retry_counts(r.suite_dir)
     if retries:
         intro += (f"\n- retries: {sum(retries.values())} tasks retried ("

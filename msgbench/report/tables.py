@@ -278,6 +278,18 @@ def commit_lines(r: Results) -> list[str]:
             for label, n in counts.items()]
 
 
+def command_lines(r: Results) -> list[str]:
+    """The commands that ran the finished cells, with their counts; cells written before
+    commands were recorded are counted apart."""
+    done = r.table[r.table["status"] == DONE]
+    counts = done["command"].fillna("").value_counts(sort=False)
+    lines = [f"`{cmd}` ({n} cell{'s' if n != 1 else ''})" for cmd, n in sorted(counts.items()) if cmd]
+    if counts.get("", 0):
+        n = int(counts[""])
+        lines.append(f"not recorded for {n} cell{'s' if n != 1 else ''} (run before commands were recorded)")
+    return lines
+
+
 def provenance_warning(r: Results, demos: int | None = None) -> str | None:
     """A warning for a table whose finished cells come from more than one commit (an
     unknown one counts as one) or from a dirty tree; None when they share one clean state."""

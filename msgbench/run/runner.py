@@ -284,8 +284,9 @@ def _write_suite_json(plan: Plan, suite_dir: Path, prov: dict[str, Any]) -> None
 
 def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address: str | None = None,
              threads: int | None = None, cache: Path | None = None, console=None,
-             progress: bool = True) -> RunSummary:
-    """Run every cell of ``plan`` that is not done yet, writing results under ``suite_dir``."""
+             progress: bool = True, command: str | None = None) -> RunSummary:
+    """Run every cell of ``plan`` that is not done yet, writing results under ``suite_dir``.
+    ``command``: the command line that chose the cells, recorded with each one."""
     import ray
     from rich.console import Console
 
@@ -299,7 +300,7 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     log = EventLog(suite_dir, uuid.uuid4().hex[:8])
     t0 = time.time()
     checksum_t0 = spent()
-    prov = provenance()
+    prov = dict(provenance(), command=command)
     run_info = dict(id=log.run_id, started=t0, workers=workers, threads=threads, address=address)
     _write_suite_json(plan, suite_dir, dict(prov, run=run_info))
     status = {c.key: cell_status(suite_dir, c.key) for c in plan.cells}
