@@ -7,10 +7,10 @@ The one way msgbench's inference defaults are chosen. The suite's methods are th
 (``grid:`` entries); its ``eval.split`` must be ``val`` (seeds from 5_000), so the
 evaluation seeds are never seen. The suite runs through the real pipeline (Ray workers,
 ManiSkill, the stream cache; resumable, results under ``results/<suite>/``). Then every
-grid point gets its success per task (Wilson interval) and its mean over tasks, and
-the file written holds the commit, the seeds, the grid, every result, and per group
-(methods alike but for the tuned options) the best point. The code's defaults cite
-the file.
+grid point gets its success per task, once (Wilson interval) and at the end, and its
+score: the mean over tasks of the two, equally weighted (``summarise``). The file
+written holds the commit, the seeds, the grid, every result, and per group (methods
+alike but for the tuned options) the best point by score. The code's defaults cite it.
 """
 
 from __future__ import annotations
@@ -40,27 +40,48 @@ def grid_groups(methods: list[Method]) -> list[list[str]]:
     return list(groups.values())
 
 
+def _rate(wins: int, n: int) -> float | None:
+    return wins / n if n else None
+
+
 def summarise(table, groups: list[list[str]], tasks: list[str]) -> tuple[list[dict], list[dict]]:
+    """Each grid point's success per task, once and at the end, and its score; per group
+    the best point by score (ties: the first in grid order).
+
+    The score is the mean over tasks of ManiSkill's two conventions, equally weighted:
+    success once alone rewards a point that passes through the goal and cannot hold it
+    (an arm that jitters there; README, "Inference defaults"). Where a cell has no
+    success at the end (episodes stopped on success), the score is success once."""
     rows = []
     for label in [m for g in groups for m in g]:
         per_task, wins, n = {}, 0, 0
         for task in tasks:
             cells = table[(table["method"] == label) & (table["task"] == task) & (table["status"] == DONE)]
             w, e = int(cells["successes"].sum()), int(cells["episodes"].sum())
-            per_task[task] = dict(success=w / e if e else None, successes=w, episodes=e,
-                                  ci95=list(wilson_interval(w, e)))
+            at_end = None if cells["successes_at_end"].isna().any() else int(cells["successes_at_end"].sum())
+            per_task[task] = dict(success=_rate(w, e), successes=w, episodes=e, ci95=list(wilson_interval(w, e)),
+                                  success_at_end=None if at_end is None else _rate(at_end, e),
+                                  successes_at_end=at_end)
             wins, n = wins + w, n + e
         done = all(v["episodes"] for v in per_task.values())
-        rows.append(dict(method=label, tasks=per_task, complete=done,
-                         mean=sum(v["success"] for v in per_task.values()) / len(tasks) if done else None,
+        once = sum(v["success"] for v in per_task.values()) / len(tasks) if done else None
+        end = (sum(v["success_at_end"] for v in per_task.values()) / len(tasks)
+               if done and all(v["success_at_end"] is not None for v in per_task.values()) else None)
+        score = None if once is None else once if end is None else (once + end) / 2
+        rows.append(dict(method=label, tasks=per_task, complete=done, mean=once, mean_at_end=end, score=score,
                          pooled_ci95=list(wilson_interval(wins, n))))
     best = []
     for g in groups:
-        scored = [r for r in rows if r["method"] in g and r["mean"] is not None]
+        scored = [r for r in rows if r["method"] in g and r["score"] is not None]
         if len(g) > 1 and scored:
-            top = max(scored, key=lambda r: r["mean"])  # ties: the first in grid order
-            best.append(dict(group=g, best=top["method"], mean=top["mean"]))
+            top = max(scored, key=lambda r: r["score"])  # ties: the first in grid order
+            best.append(dict(group=g, best=top["method"], score=top["score"], mean=top["mean"],
+                             mean_at_end=top["mean_at_end"]))
     return rows, best
+
+
+def _pair(once: float | None, end: float | None) -> str:
+    return "-" if once is None else f"{once:.2f} / {'-' if end is None else f'{end:.2f}'}"
 
 
 def main() -> None:
@@ -103,13 +124,13 @@ def main() -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1) + "\n")
     width = max(len(r["method"]) for r in rows)
-    print(f"{'method':<{width}}  " + "  ".join(f"{t:>16}" for t in tasks) + "      mean")
+    print("success once / at the end; score: their mean over tasks")
+    print(f"{'method':<{width}}  " + "  ".join(f"{t:>16}" for t in tasks) + "     score")
     for r in rows:
-        cells = "  ".join(f"{v['success']:>16.2f}" if v["success"] is not None else f"{'-':>16}"
-                          for v in r["tasks"].values())
-        print(f"{r['method']:<{width}}  {cells}  {r['mean'] if r['mean'] is None else round(r['mean'], 3):>8}")
+        cells = "  ".join(f"{_pair(v['success'], v['success_at_end']):>16}" for v in r["tasks"].values())
+        print(f"{r['method']:<{width}}  {cells}  {'-' if r['score'] is None else round(r['score'], 3):>8}")
     for b in best:
-        print(f"best of {len(b['group'])}: {b['best']} (mean {b['mean']:.3f})")
+        print(f"best of {len(b['group'])}: {b['best']} (score {b['score']:.3f})")
     print(f"wrote {path}")
 
 

@@ -106,7 +106,8 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
             rows.append(dict(cell.describe(), status=MISSING))
     cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
             "particles", "status",
-            "episodes", "successes", "success", "ci95", "success_at_end", "mean_steps", "eval_seconds", "key", "error",
+            "episodes", "successes", "success", "ci95", "successes_at_end", "success_at_end", "mean_steps",
+            "eval_seconds", "key", "error",
             "commit", "dirty", "command"]
     df = pd.DataFrame(rows)
     for c in cols:

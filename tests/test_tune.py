@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from msgbench.suite import load_suite
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,3 +35,36 @@ def test_the_tuning_grid_groups_by_the_options_it_tunes():
     assert all(m.startswith("msg:mcmc:exponential") for m in groups[0])
     assert all(m.startswith("object_frame") for m in groups[-1])
     assert all(len(set(g)) == len(g) for g in groups)
+
+
+def _cells(method: str, task: str, once: int, at_end: int | None, episodes: int = 20) -> dict:
+    return dict(method=method, task=task, status="done", successes=once, successes_at_end=at_end, episodes=episodes)
+
+
+def test_the_score_counts_success_at_the_end_as_much_as_success_once():
+    import pandas as pd
+
+    # "a" reaches every goal and holds few; "b" reaches fewer and holds them all
+    table = pd.DataFrame([_cells("a", "T1", 20, 6), _cells("a", "T2", 18, 10),
+                          _cells("b", "T1", 18, 18), _cells("b", "T2", 16, 16)])
+    rows, best = _tune_module().summarise(table, [["a", "b"]], ["T1", "T2"])
+    a, b = rows
+    assert a["mean"] == pytest.approx(0.95) and a["mean_at_end"] == pytest.approx(0.4)
+    assert a["score"] == pytest.approx(0.675) and b["score"] == pytest.approx(0.85)
+    assert a["tasks"]["T1"]["success_at_end"] == 0.3
+    assert best == [dict(group=["a", "b"], best="b", score=pytest.approx(0.85), mean=pytest.approx(0.85),
+                         mean_at_end=pytest.approx(0.85))]
+
+
+def test_without_success_at_the_end_the_score_is_success_once():
+    import pandas as pd
+
+    table = pd.DataFrame([_cells("a", "T1", 10, None), _cells("b", "T1", 12, None)])
+    rows, best = _tune_module().summarise(table, [["a", "b"]], ["T1"])
+    assert [r["score"] for r in rows] == [0.5, 0.6] and best[0]["best"] == "b"
+
+
+def test_the_corrector_grid_tunes_eta_alone_on_validation_seeds():
+    suite = load_suite(ROOT / "suites" / "tune_corrector.yaml")
+    assert suite.eval.split == "val"
+    assert [len(g) for g in _tune_module().grid_groups(list(suite.methods))] == [3]
