@@ -1,0 +1,61 @@
+"""How smooth the composed chunks and the arm are, from a run's recorded traces (a diagnostic, not a test).
+
+    python benchmarks/chunk_smoothness.py main [--results results] [--tail 30]
+
+A policy can reach a goal and fail to hold it: ManiSkill's PickCube, for example, asks for
+a static robot as well as the cube at the goal. This reads every traced episode of a suite's
+cells (``traces/*.npz``) and prints, per method and task, the mean size of the composed
+chunks' second difference (mm per waypoint: white noise in a chunk shows here) and the
+end-effector's mean speed over the episode's last ``--tail`` control steps (mm per step),
+beside the cell's success once and at the end. Nothing is simulated or sampled here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def trace_stats(path: Path, tail: int) -> tuple[float, float]:
+    """(mean chunk second difference, mean EE speed over the last ``tail`` steps), in mm."""
+    z = np.load(path, allow_pickle=False)
+    chunks = z["composed"][..., :3]  # (calls, T, 3) world positions
+    second = np.linalg.norm(np.diff(chunks, 2, axis=1), axis=-1).mean()
+    ee = z["trajectory"][-(tail + 1):, :3]
+    speed = np.linalg.norm(np.diff(ee, axis=0), axis=-1).mean()
+    return 1000 * float(second), 1000 * float(speed)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("suite", help="the suite's name (its folder under --results)")
+    parser.add_argument("--results", type=Path, default=Path("results"))
+    parser.add_argument("--tail", type=int, default=30, help="control steps at the episode's end")
+    args = parser.parse_args()
+    cells = sorted((args.results / args.suite / "cells").glob("*/metrics.json"))
+    if not cells:
+        raise SystemExit(f"error: no finished cells under {args.results / args.suite}")
+    rows: dict[tuple[str, str], list] = {}
+    for m_path in cells:
+        m = json.loads(m_path.read_text())
+        stats = [trace_stats(p, args.tail) for p in sorted((m_path.parent / "traces").glob("*.npz"))]
+        if not stats:
+            continue
+        row = rows.setdefault((m["task"], m["method"]), [[], 0, 0, 0])
+        row[0] += stats
+        row[1] += m["successes"]
+        row[2] += m.get("successes_at_end") or 0
+        row[3] += m["episodes"]
+    print(f"{'task':<18} {'method':<34} {'traces':>6} {'chunk 2nd diff mm':>17} {'EE speed mm/step':>16}"
+          f" {'once':>6} {'at end':>6}")
+    for (task, method), (stats, once, end, n) in sorted(rows.items()):
+        second, speed = np.mean(stats, axis=0)
+        print(f"{task:<18} {method:<34} {len(stats):>6} {second:>17.1f} {speed:>16.2f} {once / n:>6.2f}"
+              f" {end / n:>6.2f}")
+
+
+if __name__ == "__main__":
+    main()
