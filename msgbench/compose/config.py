@@ -17,11 +17,14 @@ from msgbench.policy.flow import STEPS
 COMPOSERS = ("ensemble", "flow", "mcmc", "mcmc_matched_steps")
 
 # The inference defaults are the best points of benchmarks/tune.py on validation seeds
-# (docs/tuning/tune.json: PickCube and StackCube, 20 episodes each; every point is there).
+# (docs/tuning/tune.json: PickCube and StackCube, 20 episodes each; every point is there;
+# eta: docs/tuning/tune_corrector.json, four tasks, scored on success once and at the end).
 DEFAULT_PARTICLES = 8  # K under a particle weighting that does not say: best of 4, 8, 16
 CORRECTOR_STEPS = 10  # Euler steps under the corrector: best of 5, 10 jointly with mcmc_steps and eta
 MCMC_STEPS = 1  # corrector steps per flow time: best of 1, 3
-ETA = 0.03  # corrector step factor: best of 0.003, 0.01, 0.03, 0.1 (0.1 fails at 10 steps)
+# corrector step factor: best of 0.003, 0.01, 0.03 (0.03 jitters the chunks and loses success
+# at the end; 0.1 fails at 10 steps, tune.json)
+ETA = 0.003
 
 
 def default_steps(composer: str | None) -> int:
