@@ -44,6 +44,15 @@ def _rate(wins: int, n: int) -> float | None:
     return wins / n if n else None
 
 
+def _tuned_options(cells) -> dict:
+    """The tuned options a point ran with, defaults resolved (its label names only the
+    options that differ from the defaults of the commit it ran on)."""
+    for opts in cells.get("options", []):
+        if isinstance(opts, dict):
+            return {k: opts[k] for k in TUNED if k in opts}
+    return {}
+
+
 def summarise(table, groups: list[list[str]], tasks: list[str]) -> tuple[list[dict], list[dict]]:
     """Each grid point's success per task, once and at the end, and its score; per group
     the best point by score (ties: the first in grid order).
@@ -68,7 +77,8 @@ def summarise(table, groups: list[list[str]], tasks: list[str]) -> tuple[list[di
         end = (sum(v["success_at_end"] for v in per_task.values()) / len(tasks)
                if done and all(v["success_at_end"] is not None for v in per_task.values()) else None)
         score = None if once is None else once if end is None else (once + end) / 2
-        rows.append(dict(method=label, tasks=per_task, complete=done, mean=once, mean_at_end=end, score=score,
+        rows.append(dict(method=label, options=_tuned_options(table[table["method"] == label]), tasks=per_task,
+                         complete=done, mean=once, mean_at_end=end, score=score,
                          pooled_ci95=list(wilson_interval(wins, n))))
     best = []
     for g in groups:

@@ -47,11 +47,13 @@ def test_the_score_counts_success_at_the_end_as_much_as_success_once():
     # "a" reaches every goal and holds few; "b" reaches fewer and holds them all
     table = pd.DataFrame([_cells("a", "T1", 20, 6), _cells("a", "T2", 18, 10),
                           _cells("b", "T1", 18, 18), _cells("b", "T2", 16, 16)])
+    table["options"] = [dict(eta=0.03, steps=10, prior="pose")] * 2 + [dict(eta=0.003, steps=10, prior="pose")] * 2
     rows, best = _tune_module().summarise(table, [["a", "b"]], ["T1", "T2"])
     a, b = rows
     assert a["mean"] == pytest.approx(0.95) and a["mean_at_end"] == pytest.approx(0.4)
     assert a["score"] == pytest.approx(0.675) and b["score"] == pytest.approx(0.85)
     assert a["tasks"]["T1"]["success_at_end"] == 0.3
+    assert a["options"] == dict(eta=0.03, steps=10) and b["options"] == dict(eta=0.003, steps=10)
     assert best == [dict(group=["a", "b"], best="b", score=pytest.approx(0.85), mean=pytest.approx(0.85),
                          mean_at_end=pytest.approx(0.85))]
 
