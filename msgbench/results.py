@@ -83,6 +83,9 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
 
     rows, seen = [], set()
     keys = {c.key for c in plan.cells} if plan else None
+    # a key is a configuration; its label is named by today's defaults (a cell run when
+    # eta=0.003 was not the default is labelled "+eta=0.003"; now it is the plain label)
+    labels = {c.key: c.method.label() for c in plan.cells} if plan else {}
     for d in sorted((Path(suite_dir) / "cells").glob("*/")):
         if keys is not None and d.name not in keys:
             continue  # another configuration's cell (older code versions, other options)
@@ -97,6 +100,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
                 git = worker if worker.get("commit") else prov.get("git") or {}
                 rec["commit"], rec["dirty"] = git.get("commit"), git.get("dirty")
                 rec["command"] = prov.get("command")
+                rec["method"] = labels.get(rec["key"], rec.get("method"))
                 if keys is None or rec["key"] in keys:
                     rows.append(rec)
                     seen.add(rec["key"])

@@ -18,7 +18,7 @@ from msgbench.policy.train import build_stream
 from msgbench.provenance import PACKAGES, SOURCE, provenance
 from msgbench.report.build import write_report
 from msgbench.report.tables import Results, command_lines, commit_lines, provenance_warning
-from msgbench.results import CORRUPT, DONE, cell_dir, cell_status
+from msgbench.results import CORRUPT, DONE, cell_dir, cell_status, collect_table
 from msgbench.run.artefacts import local_file, local_folder
 from msgbench.run.results import write_cell
 from msgbench.suite import load_suite
@@ -217,3 +217,14 @@ def test_provenance_names_commit_packages_and_machine():
     assert p["machine"]["cpu"] and p["machine"]["cores"] >= 1 and "gpu" in p["machine"]
     assert p["code_versions"] == dict(demo=versions.DEMO_VERSION, train=versions.TRAIN_VERSION,
                                       eval=versions.EVAL_VERSION)
+
+
+def test_a_cell_is_labelled_as_its_plan_names_it_now(cells):
+    """A default that changes renames a configuration (its key stays): the table uses
+    the plan's label, not the one written when the cell ran."""
+    suite, plan, suite_dir, root = cells
+    path = cell_dir(suite_dir, plan.cells[0].key) / "metrics.json"
+    m = json.loads(path.read_text())
+    path.write_text(json.dumps(dict(m, method="an older label")))
+    assert set(collect_table(suite_dir, plan, verify=False)["method"]) == {c.method.label() for c in plan.cells}
+    assert "an older label" in set(collect_table(suite_dir, None, verify=False)["method"])
