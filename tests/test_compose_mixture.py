@@ -222,7 +222,8 @@ def test_mcmc_moves_mixture_prior_samples_toward_the_composed_target():
     # weights: the weighted geometric mean has mean 0.58 on x. Measured (K = 2000): flow 0.671,
     # mcmc 0.617 (3 corrector steps), 0.580 (20 steps). The corrector also narrows the samples
     # (std 0.154, 0.062, 0.015; target 0.126): late in the flow, where the components'
-    # marginals overlap, the responsibilities flatten towards the prior weights.
+    # marginals overlap, the responsibilities flatten towards the prior weights. eta is
+    # pinned at 0.03, where these were measured: the test is the corrector, not the default.
     streams = [FrameStream(mixture_prior_field(MUS, C, m, s), g.identity_pose(1, dtype=D), toy_prior(MUS, C))
                for m, s in ((M1, S1), (M2, S2))]
     w = torch.tensor([0.5, 0.5], dtype=D)
@@ -230,7 +231,7 @@ def test_mcmc_moves_mixture_prior_samples_toward_the_composed_target():
     out = {}
     for name, kw in (("flow", {"composer": "flow"}), ("mcmc3", {"composer": "mcmc", "mcmc_steps": 3}),
                      ("mcmc20", {"composer": "mcmc", "mcmc_steps": 20})):
-        cfg = ComposeConfig(steps=20, particles=2000, final_heads=False, **kw)
+        cfg = ComposeConfig(steps=20, particles=2000, final_heads=False, eta=0.03, **kw)
         x = compose(streams, w, cfg, generator=gen(71)).state[0, :, 0]
         assert bool(torch.isfinite(x).all())
         out[name] = abs(float(x[:, 0].mean()) - target)
