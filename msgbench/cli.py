@@ -355,12 +355,16 @@ def report(
     suite: str = typer.Argument(None, help="suite name or file; default: every suite under --results"),
     results: Path = RESULTS_OPTION,
     out: Path = typer.Option("reports", "--out", help="folder for <suite>.md and <suite>.html"),
+    tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (as given to run)"),
+    seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds (as given to run)"),
+    episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
 ) -> None:
     """Write reports/<suite>.md and a self-contained .html: the paper's tables and plots.
 
     Success rates with 95% intervals, mean +- std over seeds, composer x weighting,
     ablation deltas and data scaling. Works on a partial run; missing and failed cells
-    are marked.
+    are marked. Without --tasks/--seeds/--episodes it reports what the last run of the
+    suite ran (its subset included); with them, that subset of the suite file.
     """
     from msgbench.checksum import ChecksumError
     from msgbench.policy.checkpoint_header import CheckpointError
@@ -368,12 +372,16 @@ def report(
     from msgbench.report.tables import Results, commit_lines
     from msgbench.suite.plan import make_plan
 
+    overrides = _overrides(tasks, seeds, episodes)
+    if overrides and not suite:
+        typer.echo("error: --tasks, --seeds and --episodes need a suite", err=True)
+        raise typer.Exit(2)
     names = [suite] if suite else sorted(p.parent.name for p in results.glob("*/suite.json"))
     if not names:
         typer.echo(f"error: no suite results under {results}/; run `msgbench run SUITE` first", err=True)
         raise typer.Exit(2)
     for name in names:
-        s = _suite_or_exit(name, results, prefer_run=True)  # what was run, with its subset
+        s = _suite_or_exit(name, results, overrides, prefer_run=True)  # what was run, with its subset
         try:  # every cell and checkpoint read is verified against its SHA-256
             md, html = write_report(s, results / s.name, out)
         except (ChecksumError, CheckpointError) as e:

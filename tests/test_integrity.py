@@ -228,3 +228,16 @@ def test_a_cell_is_labelled_as_its_plan_names_it_now(cells):
     path.write_text(json.dumps(dict(m, method="an older label")))
     assert set(collect_table(suite_dir, plan, verify=False)["method"]) == {c.method.label() for c in plan.cells}
     assert "an older label" in set(collect_table(suite_dir, None, verify=False)["method"])
+
+
+def test_report_takes_a_subset_of_the_suite_file(cells):
+    suite, plan, suite_dir, root = cells
+    args = ["report", str(root / "trust.yaml"), "--results", str(root / "results"), "--out", str(root / "rep")]
+    result = CliRunner().invoke(app, [*args, "--episodes", "3"])  # 3 episodes a cell: other cells
+    assert result.exit_code == 0, result.output
+    assert "cells: 2 (0 done, 0 failed, 2 missing)" in (root / "rep" / "trust.md").read_text()
+    result = CliRunner().invoke(app, [*args, "--tasks", "PickCube"])
+    assert result.exit_code == 0, result.output
+    assert "cells: 2 (2 done, 0 failed, 0 missing)" in (root / "rep" / "trust.md").read_text()
+    result = CliRunner().invoke(app, ["report", "--seeds", "0", "--results", str(root / "results")])
+    assert result.exit_code == 2 and "need a suite" in result.output
