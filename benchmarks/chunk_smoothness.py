@@ -4,7 +4,7 @@
 
 A policy can reach a goal and fail to hold it: ManiSkill's PickCube, for example, asks for
 a static robot as well as the cube at the goal. This reads every traced episode of a suite's
-cells (``traces/*.npz``) and prints, per method and task, the mean size of the composed
+cells (``traces/*.npz``) and prints, per cell (its method, task, key and commit), the mean size of the composed
 chunks' second difference (mm per waypoint: white noise in a chunk shows here) and the
 end-effector's mean speed over the episode's last ``--tail`` control steps (mm per step),
 beside the cell's success once and at the end. Nothing is simulated or sampled here.
@@ -38,23 +38,20 @@ def main() -> None:
     cells = sorted((args.results / args.suite / "cells").glob("*/metrics.json"))
     if not cells:
         raise SystemExit(f"error: no finished cells under {args.results / args.suite}")
-    rows: dict[tuple[str, str], list] = {}
-    for m_path in cells:
+    rows = []
+    for m_path in cells:  # one row a cell: a folder may hold one method at several commits or options
         m = json.loads(m_path.read_text())
         stats = [trace_stats(p, args.tail) for p in sorted((m_path.parent / "traces").glob("*.npz"))]
-        if not stats:
-            continue
-        row = rows.setdefault((m["task"], m["method"]), [[], 0, 0, 0])
-        row[0] += stats
-        row[1] += m["successes"]
-        row[2] += m.get("successes_at_end") or 0
-        row[3] += m["episodes"]
-    print(f"{'task':<18} {'method':<34} {'traces':>6} {'chunk 2nd diff mm':>17} {'EE speed mm/step':>16}"
-          f" {'once':>6} {'at end':>6}")
-    for (task, method), (stats, once, end, n) in sorted(rows.items()):
+        if stats:
+            commit = ((m.get("provenance") or {}).get("git") or {}).get("commit") or "unknown"
+            rows.append((m["task"], m["method"], m["key"][:8], commit[:7], stats, m["successes"] / m["episodes"],
+                         (m.get("successes_at_end") or 0) / m["episodes"]))
+    print(f"{'task':<18} {'method':<34} {'cell':<8} {'commit':<7} {'traces':>6} {'chunk 2nd diff mm':>17}"
+          f" {'EE speed mm/step':>16} {'once':>6} {'at end':>6}")
+    for task, method, key, commit, stats, once, end in sorted(rows, key=lambda r: r[:4]):
         second, speed = np.mean(stats, axis=0)
-        print(f"{task:<18} {method:<34} {len(stats):>6} {second:>17.1f} {speed:>16.2f} {once / n:>6.2f}"
-              f" {end / n:>6.2f}")
+        print(f"{task:<18} {method:<34} {key:<8} {commit:<7} {len(stats):>6} {second:>17.1f} {speed:>16.2f}"
+              f" {once:>6.2f} {end:>6.2f}")
 
 
 if __name__ == "__main__":
