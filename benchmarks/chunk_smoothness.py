@@ -13,10 +13,13 @@ beside the cell's success once and at the end. Nothing is simulated or sampled h
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+
+from msgbench.provenance import short
+from msgbench.results import DONE, cell_dir, collect_table
 
 
 def trace_stats(path: Path, tail: int) -> tuple[float, float]:
@@ -35,22 +38,21 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=Path("results"))
     parser.add_argument("--tail", type=int, default=30, help="control steps at the episode's end")
     args = parser.parse_args()
-    cells = sorted((args.results / args.suite / "cells").glob("*/metrics.json"))
-    if not cells:
-        raise SystemExit(f"error: no finished cells under {args.results / args.suite}")
+    suite_dir = args.results / args.suite
+    table = collect_table(suite_dir)  # every cell of the folder, checksums verified, with its commit
     rows = []
-    for m_path in cells:  # one row a cell: a folder may hold one method at several commits or options
-        m = json.loads(m_path.read_text())
-        stats = [trace_stats(p, args.tail) for p in sorted((m_path.parent / "traces").glob("*.npz"))]
+    for c in table[table["status"] == DONE].itertuples():  # one row a cell: a method at several options
+        stats = [trace_stats(p, args.tail) for p in sorted((cell_dir(suite_dir, c.key) / "traces").glob("*.npz"))]
         if stats:
-            commit = ((m.get("provenance") or {}).get("git") or {}).get("commit") or "unknown"
-            rows.append((m["task"], m["method"], m["key"][:8], commit[:7], stats, m["successes"] / m["episodes"],
-                         (m.get("successes_at_end") or 0) / m["episodes"]))
-    print(f"{'task':<18} {'method':<34} {'cell':<8} {'commit':<7} {'traces':>6} {'chunk 2nd diff mm':>17}"
+            end = float("nan") if pd.isna(c.successes_at_end) else c.successes_at_end / c.episodes
+            rows.append((c.task, c.method, c.key[:8], short(c.commit, c.dirty), stats, c.successes / c.episodes, end))
+    if not rows:
+        raise SystemExit(f"error: no finished cells with traces under {suite_dir}")
+    print(f"{'task':<18} {'method':<34} {'cell':<8} {'commit':<13} {'traces':>6} {'chunk 2nd diff mm':>17}"
           f" {'EE speed mm/step':>16} {'once':>6} {'at end':>6}")
     for task, method, key, commit, stats, once, end in sorted(rows, key=lambda r: r[:4]):
         second, speed = np.mean(stats, axis=0)
-        print(f"{task:<18} {method:<34} {key:<8} {commit:<7} {len(stats):>6} {second:>17.1f} {speed:>16.2f}"
+        print(f"{task:<18} {method:<34} {key:<8} {commit:<13} {len(stats):>6} {second:>17.1f} {speed:>16.2f}"
               f" {once:>6.2f} {end:>6.2f}")
 
 

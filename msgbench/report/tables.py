@@ -268,13 +268,17 @@ def _commits(df: pd.DataFrame) -> dict[str, int]:
     return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
+def _n_cells(n: int) -> str:
+    return f"{n} cell{'s' if n != 1 else ''}"
+
+
 def commit_lines(r: Results) -> list[str]:
     """The commits behind the finished cells, with their counts (for the report and the CLI)."""
     counts = _commits(r.table)
     if not counts:
         return ["no finished cells"]
-    return [f"commit {label} ({n} cell{'s' if n != 1 else ''})" if label != "unknown"
-            else f"unknown commit ({n} cell{'s' if n != 1 else ''}: no git checkout, or written before provenance)"
+    return [f"commit {label} ({_n_cells(n)})" if label != "unknown"
+            else f"unknown commit ({_n_cells(n)}: no git checkout, or written before provenance)"
             for label, n in counts.items()]
 
 
@@ -283,10 +287,9 @@ def command_lines(r: Results) -> list[str]:
     commands were recorded are counted apart."""
     done = r.table[r.table["status"] == DONE]
     counts = done["command"].fillna("").value_counts(sort=False)
-    lines = [f"`{cmd}` ({n} cell{'s' if n != 1 else ''})" for cmd, n in sorted(counts.items()) if cmd]
+    lines = [f"`{cmd}` ({_n_cells(n)})" for cmd, n in sorted(counts.items()) if cmd]
     if counts.get("", 0):
-        n = int(counts[""])
-        lines.append(f"not recorded for {n} cell{'s' if n != 1 else ''} (run before commands were recorded)")
+        lines.append(f"not recorded for {_n_cells(int(counts['']))} (run before commands were recorded)")
     return lines
 
 
