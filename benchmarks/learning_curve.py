@@ -1,7 +1,7 @@
 """Validation success and chunk error against the training budget, to choose the default (not a test).
 
     python benchmarks/learning_curve.py --tasks PickCube StackCube PegInsertionSide OpenDrawer \\
-        [--budgets 32x64:cosine:500 ...] [--episodes 20] [--out docs/tuning/learning_curve.jsonl]
+        [--budgets 32x64:cosine:500 mlp:cosine:2000 ...] [--episodes 20] [--out docs/tuning/learning_curve.jsonl]
 
 For every (task, width, schedule, steps) it trains the object-frame streams of the task
 (one per skill) on 10 demos (seeds from 0) and measures:
@@ -49,14 +49,27 @@ DEFAULT_BUDGETS = ["32x64:cosine:500", "32x64:cosine:1000", "32x64:cosine:2000",
                    "64x128:cosine:1000", "64x128:cosine:2000", "32x64:constant:2000"]
 
 
-def parse_budget(text: str) -> tuple[tuple[int, ...], str, int]:
-    """"32x64:cosine:2000" -> ((32, 64), "cosine", 2000)."""
+MLP = ("mlp",)  # the width token of the MLP velocity network (NetConfig's hidden and layers)
+
+
+def parse_budget(text: str) -> tuple[tuple, str, int]:
+    """"32x64:cosine:2000" -> ((32, 64), "cosine", 2000); "mlp:cosine:2000" -> (("mlp",), ...)."""
     try:
         width, schedule, steps = text.split(":")
-        return tuple(int(w) for w in width.split("x")), schedule, int(steps)
+        net = MLP if width == "mlp" else tuple(int(w) for w in width.split("x"))
+        return net, schedule, int(steps)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"budget {text!r} is not WIDTHxWIDTH:SCHEDULE:STEPS, "
-                                         "for example 32x64:cosine:2000") from None
+        raise argparse.ArgumentTypeError(f"budget {text!r} is not WIDTHxWIDTH:SCHEDULE:STEPS or "
+                                         "mlp:SCHEDULE:STEPS, for example 32x64:cosine:2000") from None
+
+
+def net_config(width: tuple) -> NetConfig:
+    return NetConfig(kind="mlp") if width == MLP else NetConfig(down_dims=width)
+
+
+def _order(width: tuple) -> tuple:
+    """UNets by width, then the MLP (widths hold ints, the MLP's token a string)."""
+    return (width == MLP, () if width == MLP else width)
 
 
 def chunk_error(model, demos, skill: int, seed: int = 0) -> dict[str, float]:
@@ -67,7 +80,7 @@ def chunk_error(model, demos, skill: int, seed: int = 0) -> dict[str, float]:
 
 
 def measure(spec, demos, held_out, width, schedule, steps, episodes: int) -> dict:
-    cfg = StreamConfig(net=NetConfig(down_dims=width))
+    cfg = StreamConfig(net=net_config(width))
     train = TrainConfig(steps=steps, schedule=schedule)
     streams, per_stream = [], []
     for choice in baseline_streams(spec, "object_frame"):
@@ -105,7 +118,7 @@ def summary(path: Path) -> None:
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     print(f"{'task':<18} {'width':>7} {'schedule':>8} {'steps':>6} {'success':>7} {'95% CI':>13} "
           f"{'held-out mm':>11} {'deg':>5} {'train mm':>8} {'train s':>7}")
-    for r in sorted(rows, key=lambda r: (r["task"], r["width"], r["schedule"], r["steps"])):
+    for r in sorted(rows, key=lambda r: (r["task"], _order(tuple(r["width"])), r["schedule"], r["steps"])):
         held = [s["held_out"] for s in r["streams"]]
         trn = [s["train_demos"] for s in r["streams"]]
         secs = [s["train_s"] for s in r["streams"] if s["train_s"] is not None]
@@ -122,7 +135,7 @@ def markdown(path: Path) -> None:
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     budgets = sorted({(tuple(r["width"]), r["schedule"], r["steps"]) for r in rows},
-                     key=lambda b: (b[1] != "cosine", b[0], b[2]))
+                     key=lambda b: (b[1] != "cosine", _order(b[0]), b[2]))
     at = {(r["task"], tuple(r["width"]), r["schedule"], r["steps"]): r for r in rows}
     print("| width | schedule | steps | " + " | ".join(tasks) + " | mean success | mean held-out mm |")
     print("|---|---|---|" + "---|" * len(tasks) + "---|---|")
