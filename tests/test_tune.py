@@ -1,6 +1,5 @@
 """benchmarks/tune.py tunes on validation seeds only, and groups a grid by what it tunes."""
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -8,15 +7,13 @@ from pathlib import Path
 import pytest
 
 from msgbench.suite import load_suite
+from tests.benchmark_scripts import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tune_module():
-    spec = importlib.util.spec_from_file_location("tune", ROOT / "benchmarks" / "tune.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("tune")
 
 
 def test_tune_refuses_the_evaluation_seeds():
