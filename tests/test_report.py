@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from msgbench.report.build import write_report
-from msgbench.report.tables import Results, ablation_table, main_table, scaling_data
+from msgbench.report.tables import Results, ablation_table, baseline_delta_table, main_table, scaling_data
 from msgbench.run.results import write_cell, write_failure
-from msgbench.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.stats import bootstrap_delta_ci, bootstrap_mean_ci, newcombe_interval, wilson_interval
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan
 
@@ -87,6 +87,40 @@ def test_ablation_delta_against_its_base(results):
     assert lo < -0.30 < hi and hi - lo < 0.7  # 20 episodes a side: a wide but bounded interval
 
 
+def test_msg_against_each_baseline(results):
+    suite, plan, suite_dir, _ = results
+    table = baseline_delta_table(Results(plan, suite_dir), 10)
+    # only the default MSG variant is compared: the sample-matching ablation has its own table
+    assert list(table.index) == ["msg:flow:exponential vs object_frame"]
+    assert list(table.columns) == ["PickCube", "OpenDrawer", "single-object avg", "multi-object avg", "all tasks"]
+    row = table.iloc[0]
+    assert row["PickCube"].startswith("+0.40 [")  # 0.75 - 0.35, every seed 0.4 apart
+    lo, hi = (float(x) for x in row["PickCube"].split("[")[1].rstrip("]").split(","))
+    assert lo < 0.40 < hi
+
+
+def test_bootstrap_delta_known_answers():
+    ones, zeros = [[np.ones(10), np.ones(20)]], [[np.zeros(10)], [np.zeros(5)]]
+    assert bootstrap_delta_ci(ones, zeros) == (1.0, 1.0, 1.0)  # no spread: a point
+    rng = np.random.default_rng(2)
+    a = [[rng.random(200) < 0.7] for _ in range(3)]
+    b = [[rng.random(200) < 0.4] for _ in range(3)]
+    d, lo, hi = bootstrap_delta_ci(a, b)
+    assert d == pytest.approx(bootstrap_mean_ci(a)[0] - bootstrap_mean_ci(b)[0])
+    assert lo < d < hi and lo > 0.15 and hi < 0.45  # about 0.3 apart, 600 episodes a side
+    neg = bootstrap_delta_ci(b, a)
+    assert neg[0] == pytest.approx(-d)
+    assert all(np.isnan(bootstrap_delta_ci(a, [])))  # no episodes on one side: no number
+
+
+def test_newcombe_interval_known_answers():
+    # Newcombe (1998), Statistics in Medicine 17, Table II, example (a): 56/70 - 48/80
+    lo, hi = newcombe_interval(56, 70, 48, 80)
+    assert (lo, hi) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    lo, hi = newcombe_interval(90, 90, 90, 90)  # both perfect: a small but honest interval
+    assert lo < 0 < hi and hi == pytest.approx(1 - wilson_interval(90, 90)[0])
+
+
 def test_scaling_points(results):
     suite, plan, suite_dir, _ = results
     df = scaling_data(Results(plan, suite_dir))
@@ -100,6 +134,7 @@ def test_report_files(results):
     md, html = md_path.read_text(), html_path.read_text()
     for section in ("## Methods x tasks (5 demos)", "## Methods x tasks (10 demos)",
                     "## Success at the end (5 demos)", "## Ablation deltas (10 demos)",
+                    "## MSG against the baselines (10 demos)",
                     "## Data scaling", "## Failed and missing cells"):
         assert section in md, section
     assert "ValueError: a real error" in md and "missing" in md

@@ -17,6 +17,7 @@ from msgbench.report import plots
 from msgbench.report.tables import (
     Results,
     ablation_table,
+    baseline_delta_table,
     command_lines,
     commit_lines,
     composer_weighting_table,
@@ -88,6 +89,13 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
                         "run to its step budget whatever happened before. The table above counts success at any "
                         "step (success once), the headline.\n\n"
                         + markdown_table(main_table(r, n, metric="success_at_end"), "method"), []))
+        deltas = baseline_delta_table(r, n)
+        if deltas is not None:
+            out.append((f"MSG against the baselines ({n} demos)",
+                        "Each MSG variant's success (once) minus each single-frame baseline's, with a bootstrap "
+                        "95% interval of the difference (episodes resampled within seeds, each side on its "
+                        "own). An interval above 0 says MSG is above that baseline there.\n\n"
+                        + markdown_table(deltas, "MSG vs baseline"), []))
         cw = composer_weighting_table(r, n)
         if cw is not None:
             out.append((f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), []))

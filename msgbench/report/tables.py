@@ -16,7 +16,7 @@ import pandas as pd
 from msgbench.frames import EE_FRAME
 from msgbench.provenance import short
 from msgbench.results import DONE, FAILED, cell_dir, collect_table
-from msgbench.stats import bootstrap_mean_ci, wilson_interval
+from msgbench.stats import bootstrap_delta_ci, bootstrap_mean_ci, newcombe_interval, wilson_interval
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 from msgbench.tasks.registry import get_task
@@ -89,23 +89,31 @@ class Results:
     def demo_counts(self) -> list[int]:
         return sorted(set(int(n) for n in self.table["demos"]))
 
+    def _rows(self, method: str, tasks: list[str], demos: int, variation: str | None) -> pd.DataFrame:
+        variation = variation or self.variations[0]
+        return self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
+                          & (self.table["demos"] == demos) & (self.table["variation"] == variation)]
+
+    def _episodes(self, metric: str) -> dict[str, np.ndarray]:
+        if metric not in METRICS:
+            raise ValueError(f"unknown metric {metric!r}; allowed: {', '.join(METRICS)}")
+        return self.episodes if metric == "success" else self.at_end
+
+    def groups(self, method: str, tasks: list[str], demos: int, variation: str | None = None,
+               metric: str = "success") -> list[list[np.ndarray]]:
+        """Episode outcomes per task (that has any), per seed: the nested input of the bootstraps."""
+        episodes, rows = self._episodes(metric), self._rows(method, tasks, demos, variation)
+        out = [[episodes[k] for k in rows.loc[rows["task"] == task, "key"] if k in episodes] for task in tasks]
+        return [g for g in out if g]
+
     def stat(self, method: str, tasks: list[str], demos: int, variation: str | None = None,
              metric: str = "success") -> Stat:
         """``variation``: an evaluation scene by name; default: the suite's first. ``metric``:
         a key of :data:`METRICS`; a cell without it (stopped at success) counts as missing."""
-        if metric not in METRICS:
-            raise ValueError(f"unknown metric {metric!r}; allowed: {', '.join(METRICS)}")
-        variation = variation or self.variations[0]
-        episodes = self.episodes if metric == "success" else self.at_end
-        rows = self.table[(self.table["method"] == method) & self.table["task"].isin(tasks)
-                          & (self.table["demos"] == demos) & (self.table["variation"] == variation)]
-        groups, per_seed, n = [], [], 0
-        for task in tasks:
-            t = rows[rows["task"] == task]
-            seeds = [episodes[k] for k in t["key"] if k in episodes]
-            if seeds:
-                groups.append(seeds)
-                n += sum(len(e) for e in seeds)
+        episodes, rows = self._episodes(metric), self._rows(method, tasks, demos, variation)
+        groups = self.groups(method, tasks, demos, variation, metric)
+        n = sum(len(e) for g in groups for e in g)
+        per_seed = []
         for seed in sorted(set(rows["seed"])):  # the std over seeds of the task-averaged rate
             s = rows[rows["seed"] == seed]
             rates = [episodes[k].mean() for k in s["key"] if k in episodes]
@@ -123,29 +131,56 @@ class Results:
                                 + sum(k not in episodes for k in rows.loc[rows["status"] == DONE, "key"])))
 
 
+def _average_groups(tasks: list[str]) -> dict[str, list[str]]:
+    """The paper's averages over a table's tasks: single-object and multi-object."""
+    return {"single-object avg": [t for t in tasks if not multi_object(t)],
+            "multi-object avg": [t for t in tasks if multi_object(t)]}
+
+
+def _columns(tasks: list[str]) -> dict[str, list[str]]:
+    """A table's columns and the tasks behind each: every task, then the averages that say
+    something (an average of more than one task; all tasks where both kinds are present)."""
+    cols = {t: [t] for t in tasks}
+    groups = _average_groups(tasks)
+    if len(tasks) > 1:
+        cols.update({name: ts for name, ts in groups.items() if ts})
+    if all(groups.values()):
+        cols["all tasks"] = tasks
+    return cols
+
+
 def main_table(r: Results, demos: int, metric: str = "success") -> pd.DataFrame:
     """Methods x tasks (Tab. I), plus single-/multi-object and overall averages, of one of
     :data:`METRICS`."""
-    tasks = r.tasks
-    groups = {"single-object avg": [t for t in tasks if not multi_object(t)],
-              "multi-object avg": [t for t in tasks if multi_object(t)]}
-    out = {}
-    for label in r.methods:
-        row = {t: r.stat(label, [t], demos, metric=metric).text() for t in tasks}
-        for name, ts in groups.items():
-            if ts and len(tasks) > 1:
-                row[name] = r.stat(label, ts, demos, metric=metric).text(with_std=False)
-        if all(groups.values()):  # both kinds present: the overall average says something new
-            row["all tasks"] = r.stat(label, tasks, demos, metric=metric).text(with_std=False)
-        out[label] = row
+    out = {label: {col: r.stat(label, ts, demos, metric=metric).text(with_std=col in r.tasks)
+                   for col, ts in _columns(r.tasks).items()}
+           for label in r.methods}
     return pd.DataFrame.from_dict(out, orient="index")
 
 
-def _default_msg(m: Method) -> bool:
+def baseline_delta_table(r: Results, demos: int) -> pd.DataFrame | None:
+    """Each default MSG variant minus each single-frame baseline, per task and on the
+    averages, with bootstrap intervals: whether MSG is above a baseline, with its error bar."""
+    msgs = [label for label, m in r.methods.items() if _default_options(m)]
+    baselines = [label for label, m in r.methods.items() if not m.is_msg]
+    if not msgs or not baselines:
+        return None
+    out = {f"{a} vs {b}": {col: _delta_text(r, a, b, ts, demos) for col, ts in _columns(r.tasks).items()}
+           for a in msgs for b in baselines}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def _default_options(m: Method) -> bool:
+    """An MSG method with every ablation option at its default (a name of its own allowed)."""
     if not m.is_msg:
         return False
     d = Method(composer=m.composer, weighting=m.weighting)
-    return all(getattr(m, f) == getattr(d, f) for f in ABLATION_OPTIONS) and not m.name
+    return all(getattr(m, f) == getattr(d, f) for f in ABLATION_OPTIONS)
+
+
+def _default_msg(m: Method) -> bool:
+    """The unnamed default MSG method of its composer and weighting (Tab. II's cells)."""
+    return _default_options(m) and not m.name
 
 
 def composer_weighting_table(r: Results, demos: int) -> pd.DataFrame | None:
@@ -179,26 +214,20 @@ def ablation_table(r: Results, demos: int) -> pd.DataFrame | None:
         base = ablation_base(m)
         if base is None or base.label() not in r.methods:
             continue
-        row = {}
-        for task in r.tasks:
-            a, b = r.stat(label, [task], demos), r.stat(base.label(), [task], demos)
-            row[task] = _delta_text(r, label, base.label(), task, demos) if a.episodes and b.episodes else "–"
-        rows[f"{label} vs {base.label()}"] = row
+        rows[f"{label} vs {base.label()}"] = {t: _delta_text(r, label, base.label(), [t], demos) for t in r.tasks}
     return pd.DataFrame.from_dict(rows, orient="index") if rows else None
 
 
-def _delta_text(r: Results, a: str, b: str, task: str, demos: int, n_boot: int = 2000) -> str:
-    def episodes(label):
-        t = r.table
-        keys = t[(t["method"] == label) & (t["task"] == task) & (t["demos"] == demos)]["key"]
-        return [r.episodes[k] for k in keys if k in r.episodes]
-
-    ea, eb = episodes(a), episodes(b)
-    rng = np.random.default_rng(0)
-    boot = lambda es: np.mean([e[rng.integers(0, len(e), (n_boot, len(e)))].mean(1) for e in es], 0)  # noqa: E731
-    d = boot(ea) - boot(eb)
-    point = np.mean([e.mean() for e in ea]) - np.mean([e.mean() for e in eb])
-    return f"{point:+.2f} [{np.quantile(d, 0.025):+.2f}, {np.quantile(d, 0.975):+.2f}]"
+def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int) -> str:
+    ga, gb = r.groups(a, tasks, demos), r.groups(b, tasks, demos)
+    delta, lo, hi = bootstrap_delta_ci(ga, gb)
+    if np.isnan(delta):
+        return "–"
+    pa, pb = (np.concatenate([e for g in gs for e in g]) for gs in (ga, gb))
+    if pa.min() == pa.max() and pb.min() == pb.max():
+        # every episode alike on both sides: the bootstrap collapses to a point
+        lo, hi = newcombe_interval(int(pa.sum()), len(pa), int(pb.sum()), len(pb))
+    return f"{delta:+.2f} [{lo:+.2f}, {hi:+.2f}]"
 
 
 def transfer_table(r: Results, task: str, demos: int) -> pd.DataFrame | None:
