@@ -99,6 +99,22 @@ def test_msg_against_each_baseline(results):
     assert lo < 0.40 < hi
 
 
+def test_deltas_pair_episodes_on_shared_scenes(results):
+    suite, plan, suite_dir, _ = results
+    r = Results(plan, suite_dir)
+    a, b = "msg:flow:exponential", "object_frame"
+    diffs = r.paired_differences(a, b, ["PickCube"], 10)
+    # per seed, 10 shared scenes; the first 3 (seed 0) or 4 (seed 1) scenes succeed for both
+    assert [len(d) for d in diffs[0]] == [10, 10] and [d.sum() for d in diffs[0]] == [4, 4]
+    assert set(np.concatenate(diffs[0])) == {0.0, 1.0}
+    text = baseline_delta_table(r, 10).loc[f"{a} vs {b}", "PickCube"]
+    lo, hi = (float(x) for x in text.split("[")[1].rstrip("]").split(","))
+    _, ulo, uhi = bootstrap_delta_ci(r.groups(a, ["PickCube"], 10), r.groups(b, ["PickCube"], 10))
+    assert lo < 0.40 < hi and hi - lo < (uhi - ulo) * 0.9  # pairing removes the shared scene difficulty
+    # the object frame's seed-1 cell on OpenDrawer failed: no partner, so no pairing
+    assert r.paired_differences(a, b, ["OpenDrawer"], 5) is None
+
+
 def test_bootstrap_delta_known_answers():
     ones, zeros = [[np.ones(10), np.ones(20)]], [[np.zeros(10)], [np.zeros(5)]]
     assert bootstrap_delta_ci(ones, zeros) == (1.0, 1.0, 1.0)  # no spread: a point

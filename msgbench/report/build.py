@@ -93,8 +93,10 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
         if deltas is not None:
             out.append((f"MSG against the baselines ({n} demos)",
                         "Each MSG variant's success (once) minus each single-frame baseline's, with a bootstrap "
-                        "95% interval of the difference (episodes resampled within seeds, each side on its "
-                        "own). An interval above 0 says MSG is above that baseline there.\n\n"
+                        "95% interval of the difference: paired on the evaluation scenes the two share "
+                        "(each scene's outcome difference resampled within its training seed), unpaired "
+                        "where the cells do not pair. An interval above 0 says MSG is above that baseline "
+                        "there.\n\n"
                         + markdown_table(deltas, "MSG vs baseline"), []))
         cw = composer_weighting_table(r, n)
         if cw is not None:

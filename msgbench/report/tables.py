@@ -68,11 +68,13 @@ class Results:
         self.methods = {c.method.label(): c.method for c in plan.cells}
         self.episodes: dict[str, np.ndarray] = {}
         self.at_end: dict[str, np.ndarray] = {}  # cells whose episodes ran to their budget
+        self.scenes: dict[str, np.ndarray] = {}  # each episode's evaluation seed: what pairs two methods
         self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
                 self.episodes[key] = ep["success"].to_numpy(dtype=float)
+                self.scenes[key] = ep["seed"].to_numpy()
                 if "success_at_end" in ep and ep["success_at_end"].notna().all():
                     self.at_end[key] = ep["success_at_end"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:
@@ -105,6 +107,30 @@ class Results:
         episodes, rows = self._episodes(metric), self._rows(method, tasks, demos, variation)
         out = [[episodes[k] for k in rows.loc[rows["task"] == task, "key"] if k in episodes] for task in tasks]
         return [g for g in out if g]
+
+    def paired_differences(self, a: str, b: str, tasks: list[str], demos: int,
+                           variation: str | None = None) -> list[list[np.ndarray]] | None:
+        """Per task, per training seed: method a's episode outcomes minus b's on the same
+        evaluation scenes, the nested input of a paired bootstrap. None unless every finished
+        cell of either method has a partner with the same scenes (then the deltas are unpaired)."""
+        out = []
+        for task in tasks:
+            cells = []
+            for method in (a, b):
+                rows = self._rows(method, [task], demos, variation)
+                cells.append({seed: key for seed, key in zip(rows["seed"], rows["key"]) if key in self.episodes})
+            if set(cells[0]) != set(cells[1]):
+                return None
+            diffs = []
+            for seed in sorted(cells[0]):
+                ka, kb = cells[0][seed], cells[1][seed]
+                if sorted(self.scenes[ka]) != sorted(self.scenes[kb]):
+                    return None
+                ia, ib = np.argsort(self.scenes[ka]), np.argsort(self.scenes[kb])
+                diffs.append(self.episodes[ka][ia] - self.episodes[kb][ib])
+            if diffs:
+                out.append(diffs)
+        return out
 
     def stat(self, method: str, tasks: list[str], demos: int, variation: str | None = None,
              metric: str = "success") -> Stat:
@@ -219,13 +245,18 @@ def ablation_table(r: Results, demos: int) -> pd.DataFrame | None:
 
 
 def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int) -> str:
+    """a minus b with a 95% interval: a paired bootstrap over the shared evaluation scenes
+    (methods meet the same scenes, so what is hard for one is hard for the other); unpaired
+    where the cells do not pair; Newcombe's interval where the differences do not vary."""
     ga, gb = r.groups(a, tasks, demos), r.groups(b, tasks, demos)
-    delta, lo, hi = bootstrap_delta_ci(ga, gb)
-    if np.isnan(delta):
+    if not ga or not gb:
         return "–"
+    paired = r.paired_differences(a, b, tasks, demos)
+    delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
+    diffs = np.concatenate([e for g in paired for e in g]) if paired else None
     pa, pb = (np.concatenate([e for g in gs for e in g]) for gs in (ga, gb))
-    if pa.min() == pa.max() and pb.min() == pb.max():
-        # every episode alike on both sides: the bootstrap collapses to a point
+    if (diffs is not None and diffs.min() == diffs.max()) or (pa.min() == pa.max() and pb.min() == pb.max()):
+        # nothing varies to resample: the bootstrap collapses to a point
         lo, hi = newcombe_interval(int(pa.sum()), len(pa), int(pb.sum()), len(pb))
     return f"{delta:+.2f} [{lo:+.2f}, {hi:+.2f}]"
 
