@@ -124,9 +124,9 @@ class Results:
             diffs = []
             for seed in sorted(cells[0]):
                 ka, kb = cells[0][seed], cells[1][seed]
-                if sorted(self.scenes[ka]) != sorted(self.scenes[kb]):
-                    return None
                 ia, ib = np.argsort(self.scenes[ka]), np.argsort(self.scenes[kb])
+                if not np.array_equal(self.scenes[ka][ia], self.scenes[kb][ib]):
+                    return None
                 diffs.append(self.episodes[ka][ia] - self.episodes[kb][ib])
             if diffs:
                 out.append(diffs)
@@ -146,7 +146,7 @@ class Results:
             if len(rates) == len(tasks):
                 per_seed.append(np.mean(rates))
         mean, lo, hi = bootstrap_mean_ci(groups)
-        pooled = np.concatenate([e for g in groups for e in g]) if groups else np.zeros(0)
+        pooled = _pooled(groups)
         if len(groups) == 1 or (len(pooled) and pooled.min() == pooled.max()):
             # one task, or every episode alike (where a bootstrap collapses to a point):
             # a binomial interval, which stays honest at small n
@@ -157,17 +157,18 @@ class Results:
                                 + sum(k not in episodes for k in rows.loc[rows["status"] == DONE, "key"])))
 
 
-def _average_groups(tasks: list[str]) -> dict[str, list[str]]:
-    """The paper's averages over a table's tasks: single-object and multi-object."""
-    return {"single-object avg": [t for t in tasks if not multi_object(t)],
-            "multi-object avg": [t for t in tasks if multi_object(t)]}
+def _pooled(groups: list[list[np.ndarray]]) -> np.ndarray:
+    """Every episode of nested groups in one array."""
+    return np.concatenate([e for g in groups for e in g]) if groups else np.zeros(0)
 
 
 def _columns(tasks: list[str]) -> dict[str, list[str]]:
-    """A table's columns and the tasks behind each: every task, then the averages that say
-    something (an average of more than one task; all tasks where both kinds are present)."""
+    """A table's columns and the tasks behind each: every task, then the paper's averages
+    that say something (an average of more than one task; all tasks where both the single-
+    and the multi-object kind are present)."""
     cols = {t: [t] for t in tasks}
-    groups = _average_groups(tasks)
+    groups = {"single-object avg": [t for t in tasks if not multi_object(t)],
+              "multi-object avg": [t for t in tasks if multi_object(t)]}
     if len(tasks) > 1:
         cols.update({name: ts for name, ts in groups.items() if ts})
     if all(groups.values()):
@@ -253,9 +254,9 @@ def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int) -> str
         return "–"
     paired = r.paired_differences(a, b, tasks, demos)
     delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
-    diffs = np.concatenate([e for g in paired for e in g]) if paired else None
-    pa, pb = (np.concatenate([e for g in gs for e in g]) for gs in (ga, gb))
-    if (diffs is not None and diffs.min() == diffs.max()) or (pa.min() == pa.max() and pb.min() == pb.max()):
+    pa, pb = _pooled(ga), _pooled(gb)
+    flat = lambda x: x.min() == x.max()  # noqa: E731
+    if (flat(_pooled(paired)) if paired else (flat(pa) and flat(pb))):
         # nothing varies to resample: the bootstrap collapses to a point
         lo, hi = newcombe_interval(int(pa.sum()), len(pa), int(pb.sum()), len(pb))
     return f"{delta:+.2f} [{lo:+.2f}, {hi:+.2f}]"
