@@ -96,7 +96,8 @@ def main() -> None:
                 policy = SingleStreamPolicy([stream(c) for c in baseline_streams(spec, base)], seed=args.seed)
             wins, t_eval = 0, time.perf_counter()
             for i in range(args.episodes):
-                ep = run_episode(spec, env, policy, first_seed + i, RolloutConfig(skill_timeouts=timeouts))
+                ep = run_episode(spec, env, policy, first_seed + i,
+                                 RolloutConfig(stop_on_success=True, skill_timeouts=timeouts))
                 wins += ep.success
             lo, hi = wilson_interval(wins, args.episodes)
             row = {"task": task, "baseline": base, "seed": args.seed, "first_seed": first_seed, "demos": args.demos,

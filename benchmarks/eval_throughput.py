@@ -98,7 +98,8 @@ def main() -> None:
     for task in args.tasks:
         spec = get_task(task)
         demos = get_demos(spec, args.demos, 0)
-        cfg = RolloutConfig(skill_timeouts=skill_timeouts([d.skill for d in demos.demos], spec.n_skills))
+        cfg = RolloutConfig(stop_on_success=True,
+                            skill_timeouts=skill_timeouts([d.skill for d in demos.demos], spec.n_skills))
         envs = make_envs(spec, 1)  # the env the loop drives (made as evaluation makes it)
         raw = raw_steps(envs.envs[0], 300, seeds[0])
         envs.close()
@@ -114,7 +115,7 @@ def main() -> None:
             serial = None
             for batch in [1, *[b for b in args.batches if b <= args.episodes]]:
                 r = run_cell(spec, policy, seeds, batch, cfg)
-                rates.record_cell(SimpleNamespace(task=SimpleNamespace(name=task), method=method), r, MODEL)
+                rates.update_eval_rates(SimpleNamespace(task=SimpleNamespace(name=task), method=method), r, MODEL)
                 del r["episodes"]
                 serial = serial or r
                 r["loop_over_raw"] = r["loop_steps_per_s"] / raw  # through the loop: without making the envs

@@ -96,7 +96,8 @@ def measure(spec, demos, held_out, width, schedule, steps, episodes: int) -> dic
     seeds = list(range(VAL_SEED_START, VAL_SEED_START + episodes))
     envs = make_envs(spec, len(seeds))
     try:
-        eps = run_episodes(spec, envs, SingleStreamPolicy(streams), seeds, RolloutConfig(skill_timeouts=timeouts))
+        eps = run_episodes(spec, envs, SingleStreamPolicy(streams), seeds,
+                           RolloutConfig(stop_on_success=True, skill_timeouts=timeouts))
     finally:
         envs.close()
     wins = sum(e.success for e in eps)

@@ -4,7 +4,7 @@
 
 One read of :class:`~msgbench.perception.source.KeypointFrameSource` = render the RGB-D
 camera once + describe the query pixels + match and fit every perceived frame. It runs
-at every policy call under ``frames: every_chunk``, and twice per two-skill episode under
+at every policy call under ``frame_rule: every_chunk``, and twice per two-skill episode under
 the default ``skill_start`` rule. Reads are on fresh resets (seeds 1000...), references
 from the task's first demo (seed 0); accuracy is over the accepted estimates.
 
@@ -67,7 +67,7 @@ def time_reads(spec, demo, backbone, reads: int) -> dict:
             for name in names:
                 if rec["frames"][name][0]["source"] == "estimate":
                     accepted += 1
-                    errors.append(frame_error(est[name][0].numpy(), spec.frames[name](env)[0].numpy()))
+                    errors.append(frame_error(est[name][0].numpy(), spec.frame_readers[name](env)[0].numpy()))
         # env steps (no rendering) for the control cycle
         action = torch.zeros(1, 7)
         import msgbench.geometry as g
@@ -166,7 +166,7 @@ def main() -> None:
     for c, ms in chunks.items():
         shares = " ".join(f"{100 * p['total_ms'] / cycles[c]:>9.0f}%" for p in percept.values())
         print(f"{c:<10} {ms:>9.1f} {cycles[c]:>9.1f} {shares}")
-    print("\n+% = one read per policy call (frames: every_chunk) over the cycle; goal for sift: <= 50%.")
+    print("\n+% = one read per policy call (frame_rule: every_chunk) over the cycle; goal for sift: <= 50%.")
     print("Under skill_start (the default) a two-skill episode reads twice, whatever its number of calls.")
 
 

@@ -29,7 +29,7 @@ class HoldPolicy:
     def reset(self, seeds=None) -> None:
         pass
 
-    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
+    def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
         B = ee_pose.shape[0]
         return Chunk(poses=ee_pose[:, None].expand(B, self.horizon, 7),
                      gripper=torch.ones(B, self.horizon, dtype=ee_pose.dtype),

@@ -39,7 +39,8 @@ def measure(task: str, root: Path) -> list[dict]:
     rows = []
     for way, scene, camera in (("plain", False, False), ("scene", True, False), ("scene+camera", True, True)):
         env = make_env(spec, render=camera, **(camera_env_kwargs() if camera else {}))
-        cfg = RolloutConfig(record_objects=True, record_chunks=True, record_scene=scene, record_camera=camera)
+        cfg = RolloutConfig(stop_on_success=True, record_objects=True, record_chunks=True, record_scene=scene,
+                            record_camera=camera)
         try:
             times = []
             for attempt in range(2):  # the first one pays the one-off costs

@@ -31,7 +31,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     spec = get_task(args.task)
     demos = get_demos(spec, args.demos, 0)
-    frame = spec.skills[args.skill].frames[-1]
+    frame = spec.skills[args.skill].stream_frames[-1]
     cfg = StreamConfig(net=NetConfig(kind=args.kind))
     samples = stream_samples(demos.demos, args.skill, frame, cfg.horizon)
     train = dataclasses.replace(TrainConfig(), steps=args.steps)

@@ -65,7 +65,7 @@ def _print_json(value) -> None:
 def list_tasks(json_out: bool = JSON_LIST) -> None:
     """The registered tasks: env id, step budget, objects and each skill's stream frames.
 
-    With --json: a list of {task, env_id, max_steps, objects, skills: [{name, frames}]}.
+    With --json: a list of {task, env_id, max_steps, objects, skills: [{name, stream_frames}]}.
     """
     from rich.table import Table
 
@@ -76,14 +76,14 @@ def list_tasks(json_out: bool = JSON_LIST) -> None:
     if json_out:
         _print_json([dict(task=spec.name, env_id=spec.env_id, max_steps=int(spec.max_episode_steps),
                           objects=list(spec.objects),
-                          skills=[dict(name=s.name, frames=list(s.frames)) for s in spec.skills])
+                          skills=[dict(name=s.name, stream_frames=list(s.stream_frames)) for s in spec.skills])
                      for spec in specs])
         return
     table = Table(title="msgbench tasks")
     for col in ("task", "env id", "max steps", "objects", "skills (stream frames, source first)"):
         table.add_column(col, overflow="fold")
     for spec in specs:
-        skills = "; ".join(f"{s.name}: {', '.join(s.frames)}" for s in spec.skills)
+        skills = "; ".join(f"{s.name}: {', '.join(s.stream_frames)}" for s in spec.skills)
         table.add_row(spec.name, spec.env_id, str(spec.max_episode_steps), ", ".join(spec.objects), skills)
     make_console().print(table)
 

@@ -108,7 +108,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
     for cell in plan.cells if plan else []:
         if cell.key not in seen:
             rows.append(dict(cell.describe(), status=MISSING))
-    cols = ["task", "demos", "seed", "method", "variation", "frames", "kind", "composer", "weighting",
+    cols = ["task", "demos", "seed", "method", "variation", "frame_source", "kind", "composer", "weighting",
             "particles", "status",
             "episodes", "successes", "success", "ci95", "successes_at_end", "success_at_end", "mean_steps",
             "eval_seconds", "key", "error",
@@ -118,5 +118,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
         if c not in df:
             df[c] = None
     df["variation"] = df["variation"].fillna("default")  # cells written before variations existed
-    df["frames"] = df["frames"].fillna("sim")
+    if "frames" in df:  # cells described before frame_source had its name
+        df["frame_source"] = df["frame_source"].fillna(df.pop("frames"))
+    df["frame_source"] = df["frame_source"].fillna("sim")
     return df[cols + [c for c in ("options",) if c in df]]

@@ -22,7 +22,7 @@ TRAIN_VERSION = 2  # 2: logvar targets per aligned time step across demos (was: 
 
 # Evaluating a cell: compose/ (solvers, both backends, scores, weightings, batched evaluation),
 # policy/single.py and api.py, tasks/rollout.py, env.py and scene_variants.py, perception/, run/stages.py's
-# evaluate_cell and build_policy. Bump it whenever a change to composition, rollout or
+# run_cell_job and build_policy. Bump it whenever a change to composition, rollout or
 # evaluation code changes any result (success, steps, episode rows), batched evaluation
 # included: cells are reused by key, so an unbumped change would be reported as if it
 # had been measured.

@@ -12,9 +12,9 @@ demos: [10]
 seeds: [0]
 methods:
   - {baseline: object_frame, name: object frame}
-  - {baseline: object_frame, frames: sift, name: object frame (keypoints)}
+  - {baseline: object_frame, frame_source: sift, name: object frame (keypoints)}
   - {composer: mcmc, weighting: exponential, name: MSG flow MCMC}
-  - {composer: mcmc, weighting: exponential, frames: sift, name: MSG flow MCMC (keypoints)}
+  - {composer: mcmc, weighting: exponential, frame_source: sift, name: MSG flow MCMC (keypoints)}
 variations:
   default: {textured: true}
   instance: {textured: true, instance: 1}

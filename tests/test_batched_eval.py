@@ -22,7 +22,7 @@ from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 SEEDS = [VAL_SEED_START + i for i in range(4)]
-ROLLOUT = RolloutConfig(max_steps=48, record_chunks=True)
+ROLLOUT = RolloutConfig(stop_on_success=True, max_steps=48, record_chunks=True)
 ACTION_TOL = 1e-5
 
 
@@ -94,7 +94,7 @@ def test_an_ended_env_is_frozen_and_the_batch_runs_on(skills, pick_demos, envs):
     policy = SingleStreamPolicy([s[-1] for s in skills], seed=0)
     eps = run_episodes(spec, envs, policy, SEEDS, RolloutConfig(max_steps=20, stop_on_success=False))
     assert all(ep.steps == 20 and ep.trajectory.shape == (21, 7) for ep in eps)
-    short = run_episodes(spec, envs, policy, SEEDS, RolloutConfig(max_steps=12))
+    short = run_episodes(spec, envs, policy, SEEDS, RolloutConfig(stop_on_success=True, max_steps=12))
     assert all(ep.steps == 12 and len(ep.gripper) == 12 and ep.skill.shape == (12,) for ep in short)
     with pytest.raises(ValueError, match="3 seeds for a batch of 4"):
         run_episodes(spec, envs, policy, SEEDS[:3], ROLLOUT)
@@ -114,7 +114,7 @@ def test_one_call_serves_envs_in_different_skills(name, skills, pick_demos, envs
     policy.reset(SEEDS)
     for b in range(len(SEEDS)):
         alone = policy.predict(ee[b:b + 1], {n: p[b:b + 1] for n, p in held.items()}, grip[b:b + 1],
-                               skill=skill[b:b + 1], envs=torch.tensor([b]))
+                               skill=skill[b:b + 1], episodes=torch.tensor([b]))
         assert (together.poses[b:b + 1] - alone.poses).abs().max() <= ACTION_TOL
         assert torch.equal(together.gripper[b:b + 1], alone.gripper)
         assert (together.progress[b:b + 1] - alone.progress).abs().max() <= ACTION_TOL
@@ -130,7 +130,7 @@ def test_success_once_and_success_at_end(pick_demos):
     policy = DemoReplayPolicy(demo)
     env = make_envs(spec, 1)
     try:
-        stopped = run_episodes(spec, env, policy, [demo.seed], RolloutConfig())[0]
+        stopped = run_episodes(spec, env, policy, [demo.seed], RolloutConfig(stop_on_success=True))[0]
         full = run_episodes(spec, env, policy, [demo.seed], RolloutConfig(stop_on_success=False))[0]
         at_first = run_episodes(spec, env, policy, [demo.seed],
                                 RolloutConfig(stop_on_success=False, max_steps=stopped.steps))[0]

@@ -44,7 +44,8 @@ def test_list_commands_print_json():
     tasks = {t["task"]: t for t in json.loads(_cli("list", "tasks", "--json"))}
     peg = tasks["PegInsertionSide"]
     assert peg["env_id"] == "PegInsertionSide-v1" and peg["objects"] == ["peg", "box"]
-    assert peg["skills"] == [{"name": "grasp", "frames": ["EE", "peg"]}, {"name": "insert", "frames": ["peg", "hole"]}]
+    assert peg["skills"] == [{"name": "grasp", "stream_frames": ["EE", "peg"]},
+                            {"name": "insert", "stream_frames": ["peg", "hole"]}]
     methods = json.loads(_cli("list", "methods", "--json"))
     assert "object_frame" in methods["baselines"] and "mcmc" in methods["composers"]
     assert "exponential" in methods["weightings"] and methods["options"]["mcmc_steps"] == MCMC_STEPS

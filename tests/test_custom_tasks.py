@@ -127,9 +127,9 @@ def test_expert_solves_fixed_seeds(name):
 def test_specs_name_the_handle_and_the_pyramid_skills():
     for name in ARTICULATED:
         spec = get_task(name)
-        assert [s.frames for s in spec.skills] == [("EE", "handle"), ("EE", "handle")]
+        assert [s.stream_frames for s in spec.skills] == [("EE", "handle"), ("EE", "handle")]
         assert "handle_link" in spec.objects
     pyramid = get_task("StackPyramid")
     assert [s.name for s in pyramid.skills] == ["graspA", "placeA", "graspC", "placeC"]
-    assert pyramid.skills[-1].frames == ("cubeC", "cubeA", "cubeB")  # three streams
-    assert len(pyramid.skills[-1].frames) == 3
+    assert pyramid.skills[-1].stream_frames == ("cubeC", "cubeA", "cubeB")  # three streams
+    assert len(pyramid.skills[-1].stream_frames) == 3

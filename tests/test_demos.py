@@ -158,7 +158,7 @@ def test_rollout_with_replay_policy_succeeds(pick_demos):
     env = make_env(spec)
     try:
         for d in pick_demos.demos:
-            ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed, RolloutConfig())
+            ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed, RolloutConfig(stop_on_success=True))
             assert ep.success, f"seed {d.seed}"
             assert ep.trajectory.shape == (ep.steps + 1, 7)
             assert ep.skill.max() == 1 and ep.skill_timeouts == []
@@ -173,7 +173,8 @@ def test_skill_timeout_fires_and_is_recorded(pick_demos):
     try:
         d = pick_demos.demos[0]
         ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed,
-                         RolloutConfig(skill_timeouts=[8, 100], switch_threshold=2.0, max_steps=40))
+                         RolloutConfig(stop_on_success=True, skill_timeouts=[8, 100], switch_threshold=2.0,
+                                       max_steps=40))
         assert ep.skill_timeouts[0] == 0
         assert int(ep.skill[8]) == 1  # moved on after 8 steps
     finally:

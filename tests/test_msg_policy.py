@@ -144,7 +144,7 @@ def test_diagnostics_of_a_batch_in_two_skills():
     assert bool(both.stream_samples[0].isnan().all()) and bool(both.weights[0].isnan().all())
     assert both.nfe == STEPS + 1 and both.particles is None  # the Euler steps and the final heads
     policy.reset([0, 1])
-    alone = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]), envs=torch.tensor([1]))
+    alone = policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([0]), episodes=torch.tensor([1]))
     assert torch.equal(both.rows(slice(1, 2)).stream_samples, alone.diagnostics.stream_samples)
     policy.reset([0])
     assert policy.predict(ee, frames, torch.ones(1, dtype=DT), skill=torch.tensor([1])).diagnostics is None

@@ -51,12 +51,12 @@ def test_sift_frames_match_ground_truth_on_known_scenes(sources, task):
         for seed in SCENE_SEEDS:
             env.reset(seed=seed)
             source.reset(env, spec)
-            names = list(spec.frames)
+            names = list(spec.frame_readers)
             est = source.read(env, names)
             record = source.diagnostics[-1]
             for name in names:
                 assert est[name].shape == (1, 7) and est[name].dtype == torch.float64
-                gt = spec.frames[name](env)[0].numpy()
+                gt = spec.frame_readers[name](env)[0].numpy()
                 if name not in source.references:
                     assert record["frames"][name][0]["source"] == "ground_truth"
                     assert np.allclose(est[name][0].numpy(), gt)
@@ -101,7 +101,8 @@ def test_the_source_plugs_into_the_rollout(sources, pick_demos):
     demo = pick_demos.demos[1]
     env = make_env(spec, variation={"textured": True}, **CAMERA.env_kwargs())
     try:
-        ep = run_episode(spec, env, DemoReplayPolicy(demo), demo.seed, RolloutConfig(), frame_source=source)
+        ep = run_episode(spec, env, DemoReplayPolicy(demo), demo.seed, RolloutConfig(stop_on_success=True),
+                         frame_source=source)
     finally:
         env.close()
     assert ep.success
@@ -140,7 +141,8 @@ def test_keypoint_frames_in_a_batch_are_those_of_lone_episodes(sources, pick_dem
     together, lone = Recorded(), []
     envs = make_envs(spec, 2, **kwargs)
     try:
-        run_episodes(spec, envs, DemoReplayPolicy(demo), seeds, RolloutConfig(), frame_source=together)
+        run_episodes(spec, envs, DemoReplayPolicy(demo), seeds, RolloutConfig(stop_on_success=True),
+                     frame_source=together)
         assert source.diagnostics[0]["rows"] == [0, 1]
     finally:
         envs.close()
@@ -148,7 +150,8 @@ def test_keypoint_frames_in_a_batch_are_those_of_lone_episodes(sources, pick_dem
         alone = Recorded()
         env = make_envs(spec, 1, **kwargs)
         try:
-            run_episodes(spec, env, DemoReplayPolicy(demo), [seed], RolloutConfig(), frame_source=alone)
+            run_episodes(spec, env, DemoReplayPolicy(demo), [seed], RolloutConfig(stop_on_success=True),
+                         frame_source=alone)
         finally:
             env.close()
         lone.append(alone.got[0])

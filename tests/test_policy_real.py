@@ -66,7 +66,7 @@ def test_single_stream_policy_drives_the_rollout(object_streams):
     env = make_env(spec)
     try:
         ep = run_episode(spec, env, SingleStreamPolicy(object_streams), EVAL_SEED_START,
-                         RolloutConfig(max_steps=48))
+                         RolloutConfig(stop_on_success=True, max_steps=48))
     finally:
         env.close()
     assert ep.steps == 48 and len(ep.calls) == 6

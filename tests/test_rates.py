@@ -69,9 +69,9 @@ def test_a_damaged_rates_file_counts_as_empty_and_is_rewritten(tmp_path):
     assert rates.load_rates(cache) == {}
     suite = load_suite(SMOKE)
 
-    class Job:  # what record_demos reads of a DemoJob
+    class Job:  # what update_demo_rate reads of a DemoJob
         task, n = suite.tasks[0], 5
 
-    rates.record_demos(Job, 10.0, cache)
-    rates.record_demos(Job, 20.0, cache)
+    rates.update_demo_rate(Job, 10.0, cache)
+    rates.update_demo_rate(Job, 20.0, cache)
     assert rates.load_rates(cache)["demo_s"]["PickCube"] == pytest.approx(0.5 * 4.0 + 0.5 * 2.0)

@@ -321,7 +321,7 @@ def test_tiny_instance_transfer_suite(ci_run, tmp_path):
     suite = tmp_path / "transfer.yaml"
     suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
 name: transfer
-methods: [object_frame, {{baseline: object_frame, frames: sift}}]
+methods: [object_frame, {{baseline: object_frame, frame_source: sift}}]
 variations: {{default: {{textured: true}}, clutter: {{textured: true, clutter: 3}}}}
 eval: {{episodes: 1, max_steps: 16}}
 traces: {{episodes: 0}}
@@ -329,8 +329,8 @@ traces: {{episodes: 0}}
     _run(["run", str(suite), "--results", str(tmp_path), "--no-progress"], ci_run["cache"])
     table = pd.read_parquet(tmp_path / "transfer" / "table.parquet")
     assert len(table) == 4 and set(table["status"]) == {"done"}
-    assert set(table["variation"]) == {"default", "clutter"} and set(table["frames"]) == {"sim", "sift"}
-    for key in table[table["frames"] == "sift"]["key"]:
+    assert set(table["variation"]) == {"default", "clutter"} and set(table["frame_source"]) == {"sim", "sift"}
+    for key in table[table["frame_source"] == "sift"]["key"]:
         ep = pd.read_parquet(tmp_path / "transfer" / "cells" / key / "episodes.parquet")
         assert (ep["frame_pos_cm"] < 1.5).all() and (ep["frame_rot_deg"] < 10).all()
     _run(["report", "transfer", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])

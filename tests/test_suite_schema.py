@@ -55,6 +55,12 @@ MALFORMED = {
     "composer without weighting": (GOOD + "  - {composer: flow}\n", ["methods[2]", "needs a weighting"]),
     "a renamed option": (GOOD + "  - {composer: flow, weighting: linear, ode_steps: 5}\n",
                          ["s.yaml:7:", "methods[2].ode_steps", "now called steps", "steps: 5"]),
+    "the old name of frame_source": (GOOD + "  - {baseline: object_frame, frames: sift}\n",
+                                     ["s.yaml:7:", "methods[2].frames", "now called frame_source",
+                                      "frame_source: sift"]),
+    "the old name of eval.frame_rule": (GOOD + "eval: {frames: every_chunk}\n",
+                                        ["s.yaml:7:", "eval.frames", "now called frame_rule",
+                                         "frame_rule: every_chunk"]),
     "same method twice": (GOOD + "  - {composer: ensemble, weighting: exponential}\n",
                           ["same options", "msg:ensemble:exponential"]),
     "missing methods": ("name: t\ntasks: [PickCube]\ndemos: [5]\n", ["methods", "Field required"]),
@@ -62,7 +68,8 @@ MALFORMED = {
     "not yaml": ("name: [t\n", ["s.yaml:", "not valid YAML"]),
     "unknown variation option": (GOOD + "variations: {default: {}, odd: {clutterr: 3}}\n",
                                  ["variations", "variation 'odd'", "clutter"]),
-    "unknown frame source": (GOOD + "  - {baseline: global, frames: orb}\n", ["methods[2].frames", "'sift'"]),
+    "unknown frame source": (GOOD + "  - {baseline: global, frame_source: orb}\n",
+                             ["methods[2].frame_source", "'sift'"]),
     "not a mapping": ("- a\n- b\n", ["a suite is a mapping"]),
     "a key given twice": (GOOD + "demos: [3]\n", ["s.yaml:7:", "demos: given twice", "first on line 3"]),
     "a nested key given twice": (GOOD + "eval: {episodes: 3,\n  episodes: 4}\n",
@@ -292,25 +299,25 @@ def test_plan_stream_paths_are_the_stream_cache_paths(tmp_path):
 
 
 def test_variations_and_keypoint_frames_make_their_own_cells(tmp_path):
-    text = GOOD + "  - {baseline: object_frame, frames: sift}\nvariations: {default: {}, clutter: {clutter: 2}}\n"
+    text = GOOD + "  - {baseline: object_frame, frame_source: sift}\nvariations: {default: {}, clutter: {clutter: 2}}\n"
     cells = _one(text, tmp_path)
     assert len(cells) == 3 * 2 and len({c.key for c in cells}) == 6
     base = {c.key for c in _one(GOOD, tmp_path)}
-    default = {c.key for c in cells if c.variation == "default" and c.method.frames == "sim"}
+    default = {c.key for c in cells if c.variation == "default" and c.method.frame_source == "sim"}
     assert default == base  # a default scene and ground-truth frames keep the earlier keys
-    sift = [c for c in cells if c.method.frames == "sift"]
-    assert sift[0].method.label() == "object_frame+frames=sift"
-    assert {s.id for c in sift for k in c.streams for s in k} <= {s.id for c in cells if c.method.frames == "sim"
+    sift = [c for c in cells if c.method.frame_source == "sift"]
+    assert sift[0].method.label() == "object_frame+frame_source=sift"
+    assert {s.id for c in sift for k in c.streams for s in k} <= {s.id for c in cells if c.method.frame_source == "sim"
                                                                   for k in c.streams for s in k}
 
 
 def test_dino_weights_is_a_perception_option_that_only_keypoint_cells_key_on(tmp_path):
-    text = GOOD + "  - {baseline: object_frame, frames: dino}\n"
+    text = GOOD + "  - {baseline: object_frame, frame_source: dino}\n"
     cells = _one(text, tmp_path)
-    dino = [c for c in cells if c.method.frames == "dino"]
+    dino = [c for c in cells if c.method.frame_source == "dino"]
     assert "dino_weights" not in dino[0].perception  # unset: the keys it came after hold
     named = _one(text + "perception: {dino_weights: /models/dinov2-small}\n", tmp_path)
-    assert [c for c in named if c.method.frames == "dino"][0].perception["dino_weights"] == "/models/dinov2-small"
+    assert [c for c in named if c.method.frame_source == "dino"][0].perception["dino_weights"] == "/models/dinov2-small"
     changed = {c.key for c in named} ^ {c.key for c in cells}
     assert len(changed) == 2 * len(dino)  # the dino cells, and no others
 
@@ -321,3 +328,30 @@ def test_trace_camera_is_a_trace_option_outside_the_keys(tmp_path):
     assert [c.key for c in camera] == [c.key for c in plain]  # traces change no result
     assert all(c.trace_camera and c.trace_episodes == 1 for c in camera)
     assert not any(c.trace_camera for c in plain)
+
+
+def test_renamed_options_keep_the_name_their_cells_were_first_keyed_under(tmp_path):
+    """frame_source and eval.frame_rule were method option ``frames`` and ``eval.frames``:
+    cell keys spell them as before, so every earlier cell keeps its key."""
+    text = GOOD + "  - {baseline: object_frame, frame_source: sift}\neval: {frame_rule: every_chunk}\n"
+    cells = _one(text, tmp_path)
+    sift = cells[2].identity()
+    assert sift["method"]["frames"] == "sift" and "frame_source" not in sift["method"]
+    assert sift["eval"]["frames"] == "every_chunk" and "frame_rule" not in sift["eval"]
+    assert "frames" not in cells[0].identity()["method"]  # the default source stays out, as before
+    assert {"episodes", "split", "batch"}.isdisjoint(sift["eval"])
+
+
+def test_the_worker_rollout_config_is_the_suite_eval_options(tmp_path):
+    """A cell carries its EvalOptions; the worker's RolloutConfig takes them, with one default each."""
+    from msgbench.tasks.rollout import RolloutConfig
+
+    cell = _one(GOOD, tmp_path)[0]
+    cfg, default = cell.eval.rollout_config([5, 9]), RolloutConfig()
+    for name in ("exec_horizon", "frame_rule", "max_steps", "stop_on_success"):
+        assert getattr(cfg, name) == getattr(default, name), name
+    assert cfg.skill_timeouts == [5, 9]
+    changed = _one(GOOD + "eval: {frame_rule: every_chunk, stop_on_success: true, skill_timeouts: false, "
+                          "exec_horizon: 4}\n", tmp_path)[0].eval.rollout_config([5, 9], record_chunks=True)
+    assert (changed.frame_rule, changed.stop_on_success, changed.skill_timeouts, changed.exec_horizon,
+            changed.record_chunks) == ("every_chunk", True, None, 4, True)

@@ -32,7 +32,7 @@ def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
         env.reset(seed=3)
         first = read_objects(spec, env)
         frames = read_frames(spec, env)
-        assert set(frames) >= {f for s in spec.skills for f in s.frames}
+        assert set(frames) >= {f for s in spec.skills for f in s.stream_frames}
         env.step(torch.as_tensor(env.action_space.sample()))
         env.reset(seed=3)
         again = read_objects(spec, env)

@@ -46,12 +46,12 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
     skills = [[models[c] for c in skill] for skill in msg_streams(spec)]
     starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in pick_demos.demos])
     cell = tmp_path_factory.mktemp("cell")
-    rollout = RolloutConfig(max_steps=MAX_STEPS, skill_timeouts=[SWITCH_AT, MAX_STEPS],
+    rollout = RolloutConfig(stop_on_success=True, max_steps=MAX_STEPS, skill_timeouts=[SWITCH_AT, MAX_STEPS],
                             record_objects=True, record_chunks=True, record_scene=True)
     env = make_env(spec)
     try:
         env.reset(seed=SEED)
-        start_cube = spec.frames["cube"](env)[0].clone()
+        start_cube = spec.frame_readers["cube"](env)[0].clone()
         out = {}
         for weighting, k in (("particle_2d", PARTICLES), ("logvar_2d", 1)):
             policy = MSGPolicy(skills, ComposeConfig("flow", weighting=weighting, particles=k), start_poses=starts,
@@ -61,7 +61,7 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
                                   meta={"composer": "flow", "weighting": weighting})
             out[weighting] = (ep, path)
         msg = MSGPolicy(skills, ComposeConfig("flow", weighting="exponential"))
-        plain = run_episode(spec, env, msg, SEED, RolloutConfig(max_steps=8))
+        plain = run_episode(spec, env, msg, SEED, RolloutConfig(stop_on_success=True, max_steps=8))
         single = run_episode(spec, env, SingleStreamPolicy([s[1] for s in skills]), SEED, rollout)  # object frame
         single_path = record_episode(single, spec, tmp_path_factory.mktemp("single") / "ep.rrd",
                                      stream_labels=[["cube"], ["goal"]])
@@ -73,8 +73,8 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
     env = make_env(spec, render=True, **camera_env_kwargs())
     try:
         camera = run_episode(spec, env, SingleStreamPolicy([s[1] for s in skills]), SEED,
-                             RolloutConfig(max_steps=CAMERA_STEPS, record_objects=True, record_chunks=True,
-                                           record_scene=True, record_camera=True))
+                             RolloutConfig(stop_on_success=True, max_steps=CAMERA_STEPS, record_objects=True,
+                                           record_chunks=True, record_scene=True, record_camera=True))
         camera_path = record_episode(camera, spec, tmp_path_factory.mktemp("camera") / "ep.rrd",
                                      stream_labels=[["cube"], ["goal"]])
     finally:
@@ -381,7 +381,7 @@ def test_scene_meshes_are_the_simulators_own_geometry():
         for name in meshes:
             assert np.array_equal(again[name]["vertices"], meshes[name]["vertices"]), name
             assert np.allclose(again[name]["color"], meshes[name]["color"], atol=1e-3), name
-        assert np.allclose(poses["cube"], spec.frames["cube"](env)[0].numpy(), atol=1e-6)
+        assert np.allclose(poses["cube"], spec.frame_readers["cube"](env)[0].numpy(), atol=1e-6)
         assert np.allclose(poses["panda/panda_hand"], u.agent.robot.links_map["panda_hand"].pose.raw_pose[0].numpy())
         assert all(p.shape == (7,) and p.dtype == np.float64 for p in poses.values())
     finally:

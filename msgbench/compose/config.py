@@ -1,8 +1,12 @@
-"""What to compose and what comes back: :class:`ComposeConfig` and :class:`ComposeResult`.
+"""What to compose and what comes back: :class:`ComposeConfig` and :class:`ComposeResult`,
+and :data:`COMPOSER_RULES`, what the rest of msgbench knows of each composer.
 
 ComposeConfig is THE place of every composition option's default: a suite's method builds
 one (``suite.schema.Method.compose_config``), MSGPolicy takes it as one object, and the
-composers read it.
+composers read it. COMPOSER_RULES is THE place of each composer's rules: the options it
+reads (the suite schema and the cell keys), its default steps, its loop (the solver), its
+cost class (``run.rates``), its name in tables and the method an ablation of it is
+measured against (``report``).
 """
 
 from __future__ import annotations
@@ -13,8 +17,6 @@ import torch
 
 from msgbench.compose.weights import WEIGHTINGS
 from msgbench.policy.flow import STEPS
-
-COMPOSERS = ("ensemble", "flow", "mcmc", "mcmc_matched_steps")
 
 # The inference defaults are the best points of benchmarks/tune.py on validation seeds
 # (docs/tuning/tune.json: PickCube and StackCube, 20 episodes each; every point is there;
@@ -27,10 +29,60 @@ MCMC_STEPS = 1  # corrector steps per flow time: best of 1, 3
 ETA = 0.003
 
 
+CORRECTOR_OPTIONS = ("mcmc_steps", "eta")  # options only some composers read
+
+
+@dataclasses.dataclass(frozen=True)
+class ComposerRule:
+    """One composer's rules.
+
+    Attributes:
+        title: its name in tables.
+        reads: which of :data:`CORRECTOR_OPTIONS` it reads (the others are unused: a change
+            of their defaults keeps its cells' keys).
+        steps: Euler steps where a method does not say.
+        loop: "ensemble" (each stream integrates alone) or "flow" (one composed state).
+        corrector: M annealed Langevin corrector steps at every flow time.
+        matched_steps: flow with steps x (M + 1) Euler steps, the corrector's count of
+            network evaluations (the paper's "MCMC-matched steps" ablation).
+        ablation_base: the composer an ablation of it is measured against.
+    """
+
+    title: str
+    reads: tuple[str, ...]
+    steps: int
+    loop: str
+    corrector: bool = False
+    matched_steps: bool = False
+    ablation_base: str | None = None
+
+    def flow_steps(self, steps: int, mcmc_steps: int) -> int:
+        """Euler steps the loop integrates."""
+        return steps * (mcmc_steps + 1) if self.matched_steps else steps
+
+    def cost_name(self, mcmc_steps: int) -> str:
+        """The composer's part of a policy cost class (``run.rates.policy_class``)."""
+        if self.corrector:
+            return f"{self.loop} mcmc{mcmc_steps}"
+        if self.matched_steps:
+            return f"{self.loop} x{mcmc_steps + 1}"
+        return self.loop
+
+
+COMPOSER_RULES: dict[str, ComposerRule] = {
+    "ensemble": ComposerRule("ensemble", (), STEPS, "ensemble"),
+    "flow": ComposerRule("flow", (), STEPS, "flow"),
+    "mcmc": ComposerRule("flow + MCMC", ("mcmc_steps", "eta"), CORRECTOR_STEPS, "flow", corrector=True),
+    # the corrector's count of flow steps, so the same default as mcmc; an ablation of flow
+    "mcmc_matched_steps": ComposerRule("flow, MCMC-matched steps", ("mcmc_steps",), CORRECTOR_STEPS, "flow",
+                                       matched_steps=True, ablation_base="flow"),
+}
+COMPOSERS = tuple(COMPOSER_RULES)
+
+
 def default_steps(composer: str | None) -> int:
-    """Euler steps where a method does not say: CORRECTOR_STEPS under mcmc (and under
-    mcmc_matched_steps, its ablation with the same count of flow steps), else STEPS."""
-    return CORRECTOR_STEPS if composer in ("mcmc", "mcmc_matched_steps") else STEPS
+    """Euler steps where a method does not say: its composer's (``COMPOSER_RULES``), else STEPS."""
+    return COMPOSER_RULES[composer].steps if composer in COMPOSER_RULES else STEPS
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,25 +104,25 @@ class MSGPolicy:
                 single.generator = self.generator
 
     @torch.no_grad()
-    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
+    def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
         B, T = ee_pose.shape[0], self.skills[0][0].cfg.horizon
-        envs = episode_rows(envs, B)
+        episodes = episode_rows(episodes, B)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         diag: Diagnostics | None = None
         for k in torch.unique(skill).tolist():
             k = min(k, len(self.skills) - 1)
             rows = (skill.clamp(max=len(self.skills) - 1) == k).nonzero().flatten()
-            held = {n: p[rows] for n, p in frames.items()}
+            held_k = {n: p[rows] for n, p in held.items()}
             if self._single[k] is not None:  # one stream: straight through
-                chunk = self._single[k].predict(ee_pose[rows], held, gripper[rows], skill=skill[rows] * 0,
-                                                envs=envs[rows])
+                chunk = self._single[k].predict(ee_pose[rows], held_k, gripper[rows], skill=skill[rows] * 0,
+                                                episodes=episodes[rows])
                 poses[rows], grip[rows], prog[rows] = chunk.poses, chunk.gripper, chunk.progress
                 continue
-            virtual = self._virtual_poses(ee_pose[rows], envs[rows]) if self.cfg.particles > 1 else None
+            virtual = self._virtual_poses(ee_pose[rows], episodes[rows]) if self.cfg.particles > 1 else None
             streams = []
             for model in self.skills[k]:
-                frame, ee_local, context = _stream_inputs(model, ee_pose[rows], held)
+                frame, ee_local, context = _stream_inputs(model, ee_pose[rows], held_k)
                 cond = local_v = None
                 if virtual is not None:  # per-particle conditions; the lead keeps the true pose
                     local_v = g.to_local(virtual, frame[:, None])
@@ -132,11 +132,11 @@ class MSGPolicy:
                     cond = model.condition(local_v.flatten(0, 1), grip_k, ctx_k).reshape(len(rows), Kp, -1)
                 streams.append(from_stream_model(model, frame, ee_local, gripper[rows], context=context, cond=cond,
                                                  particle_poses=local_v))
-            out = compose(streams, self.weighting, self.cfg, generator=rng.rows(self.generator, envs[rows]),
+            out = compose(streams, self.weighting, self.cfg, generator=rng.rows(self.generator, episodes[rows]),
                           impl=self.impl)
             if virtual is not None:
                 idx = min(self.exec_horizon, out.state.shape[2] - 1)
-                self.virtual[envs[rows]] = out.state[:, :, idx, :7]
+                self.virtual[episodes[rows]] = out.state[:, :, idx, :7]
             lead = out.state[:, 0]  # (b, T, 8) world
             poses[rows] = torch.cat([lead[..., :3], lead[..., 3:7]], -1)
             grip[rows] = binary_gripper(lead[..., 7])
@@ -157,23 +157,23 @@ class MSGPolicy:
                            particles=out.stream_samples[..., :7].permute(0, 3, 1, 2, 4) if many else None,
                            composed_particles=out.state[..., :7] if many else None, nfe=out.nfe)
 
-    def _virtual_poses(self, ee_pose: torch.Tensor, envs: torch.Tensor) -> torch.Tensor:
-        """(b, K, 7) for the episodes ``envs`` (b,): particle 0 is the true EE pose (b, 7); the
+    def _virtual_poses(self, ee_pose: torch.Tensor, episodes: torch.Tensor) -> torch.Tensor:
+        """(b, K, 7) for the episodes ``episodes`` (b,): particle 0 is the true EE pose (b, 7); the
         others carry their virtual poses, drawn from the demos' start poses (each episode
         from its own generator) at the episode's first call."""
         K = self.cfg.particles
-        N = self.episodes or int(envs.max()) + 1
+        N = self.episodes or int(episodes.max()) + 1
         if self.virtual is None or self.virtual.shape[0] < N:
             self.virtual = ee_pose.new_zeros(N, K, 7)
             self.virtual_ready = torch.zeros(N, dtype=torch.bool)
-        new = ~self.virtual_ready[envs]
+        new = ~self.virtual_ready[episodes]
         if bool(new.any()):
-            fresh = envs[new]
+            fresh = episodes[new]
             if self.start_poses is not None:
                 idx = rng.randint(len(self.start_poses), (len(fresh), K), generator=rng.rows(self.generator, fresh))
                 self.virtual[fresh] = self.start_poses.to(ee_pose.dtype)[idx]
             else:
                 self.virtual[fresh] = ee_pose[new][:, None].expand(-1, K, 7)
             self.virtual_ready[fresh] = True
-        self.virtual[envs, 0] = ee_pose
-        return self.virtual[envs]
+        self.virtual[episodes, 0] = ee_pose
+        return self.virtual[episodes]

@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 
 from msgbench.compose.backend import HEADS, Backend
-from msgbench.compose.config import ComposeConfig, ComposeResult
+from msgbench.compose.config import COMPOSER_RULES, ComposeConfig, ComposeResult
 from msgbench.compose.mean import weighted_state_mean
 from msgbench.compose.scores import PriorScores, group_to_dims
 from msgbench.compose.weights import Weighting, WeightInputs
@@ -56,12 +56,10 @@ class Solver:
     def run(self) -> ComposeResult:
         cfg = self.cfg
         Z0 = initial_states(self.backend, cfg.particles, cfg.sample_matching, self.generator)
-        if cfg.composer == "ensemble":
+        rule = COMPOSER_RULES[cfg.composer]
+        if rule.loop == "ensemble":
             return self.ensemble(Z0)
-        if cfg.composer == "mcmc":
-            return self.flow(Z0, cfg.steps, cfg.mcmc_steps)
-        steps = cfg.steps * (cfg.mcmc_steps + 1) if cfg.composer == "mcmc_matched_steps" else cfg.steps
-        return self.flow(Z0, steps, 0)
+        return self.flow(Z0, rule.flow_steps(cfg.steps, cfg.mcmc_steps), cfg.mcmc_steps if rule.corrector else 0)
 
     # ------------------------------------------------------------ pieces
     def fields(self, zm: torch.Tensor, t: float, heads: tuple, velocity: bool = True):

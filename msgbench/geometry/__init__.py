@@ -1,7 +1,7 @@
 """Poses on R^3 x S^3: ``[x, y, z, qw, qx, qy, qz]``, metres, wxyz. Pure torch, no simulator."""
 
+from msgbench.geometry.acpl_frame import acpl_frame
 from msgbench.geometry.ee_action import ee_action_to_pose, pose_to_ee_action
-from msgbench.geometry.frames import acpl_frame
 from msgbench.geometry.mean import weighted_pose_mean
 from msgbench.geometry.pose import (
     check_pose,

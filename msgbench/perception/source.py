@@ -2,7 +2,7 @@
 
 It plugs into :func:`msgbench.tasks.rollout.run_episode` (``frame_source=``) in place of
 the simulator's ground truth. At every ``read`` (the rollout reads at the episode's
-start, at skill switches, and at every policy call under ``frames: every_chunk``) it
+start, at skill switches, and at every policy call under ``frame_rule: every_chunk``) it
 renders the camera once, describes the query pixels once, and for each perceived frame:
 
 1. matches the frame's reference keypoints to the query pixels (descriptor similarity);
@@ -102,7 +102,7 @@ def default_targets(spec, env=None) -> dict[str, str]:
     attribute) and, given ``env``, that object is not hidden (goal markers are).
     """
     out = {}
-    for name, reader in spec.frames.items():
+    for name, reader in spec.frame_readers.items():
         attr = getattr(reader, "actor", None)
         if attr is None:
             continue
@@ -179,7 +179,7 @@ class KeypointFrameSource:
             for name, attr in targets.items():
                 obj = getattr(env.unwrapped, attr)
                 pose = np.asarray(demo.frames[name][0], dtype=np.float64)
-                now = spec.frames[name](env)[0].cpu().numpy().astype(np.float64)
+                now = spec.frame_readers[name](env)[0].cpu().numpy().astype(np.float64)
                 if np.abs(now[:3] - pose[:3]).max() > POSE_CHECK_TOL:
                     raise RuntimeError(
                         f"resetting {spec.name} with the demo's seed {demo.seed} put frame {name!r} at "
@@ -230,7 +230,7 @@ class KeypointFrameSource:
                 record["frames"][name] = [e[name].summary() for e in per_env]
         for name in names:
             if name not in out:
-                out[name] = torch.cat([self.spec.frames[name](locate(r)[0]).to(torch.float64)[locate(r)[1]][None]
+                out[name] = torch.cat([self.spec.frame_readers[name](locate(r)[0]).to(torch.float64)[locate(r)[1]][None]
                                        for r in rows])
                 record["frames"][name] = [{"source": "ground_truth"}] * len(rows)
         self.diagnostics.append(record)

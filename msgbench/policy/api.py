@@ -98,20 +98,21 @@ class Policy(Protocol):
 
     def reset(self, seeds: Sequence[int] | None = None) -> None: ...
 
-    def predict(self, ee_pose: torch.Tensor, frames: dict[str, torch.Tensor], gripper: torch.Tensor,
-                *, skill: torch.Tensor, envs: torch.Tensor | None = None) -> Chunk:
-        """ee_pose: (b, 7) world; frames: name -> (b, 7) world, the skills' frames as read by
-        the rollout; gripper: (b,) last commanded gripper; skill: (b,) skill index per env;
-        envs: (b,) which episodes of the last reset these rows are (default: all, in order;
-        the rollout passes the envs still running). Returns a Chunk of T_p >= T_a."""
+    def predict(self, ee_pose: torch.Tensor, held: dict[str, torch.Tensor], gripper: torch.Tensor,
+                *, skill: torch.Tensor, episodes: torch.Tensor | None = None) -> Chunk:
+        """ee_pose: (b, 7) world; held: frame name -> (b, 7) world, the skills' frame poses
+        as the rollout holds them; gripper: (b,) last commanded gripper; skill: (b,) skill
+        index per row; episodes: (b,) which episodes of the last reset these rows are
+        (default: all, in order; the rollout passes the episodes still running). Returns a
+        Chunk of T_p >= T_a."""
         ...
 
 
-def episode_rows(envs: torch.Tensor | None, b: int) -> torch.Tensor:
-    """(b,) episode index of each input row: ``envs``, or 0..b-1 when every episode is there."""
-    if envs is None:
+def episode_rows(episodes: torch.Tensor | None, b: int) -> torch.Tensor:
+    """(b,) episode index of each input row: ``episodes``, or 0..b-1 when every episode is there."""
+    if episodes is None:
         return torch.arange(b)
-    envs = torch.as_tensor(envs, dtype=torch.long).reshape(-1)
-    if len(envs) != b:
-        raise ValueError(f"envs names {len(envs)} episodes for {b} input rows")
-    return envs
+    episodes = torch.as_tensor(episodes, dtype=torch.long).reshape(-1)
+    if len(episodes) != b:
+        raise ValueError(f"episodes names {len(episodes)} episodes for {b} input rows")
+    return episodes

@@ -43,17 +43,17 @@ def baseline_streams(spec: TaskSpec, baseline: str) -> list[StreamChoice]:
     out = []
     for k, skill in enumerate(spec.skills):
         if baseline == "start_frame":
-            out.append(StreamChoice(k, skill.frames[0]))
+            out.append(StreamChoice(k, skill.stream_frames[0]))
         elif baseline == "object_frame":
-            out.append(StreamChoice(k, _target(skill.frames)))
+            out.append(StreamChoice(k, _target(skill.stream_frames)))
         elif baseline == "acpl":
-            target = _target(skill.frames)
+            target = _target(skill.stream_frames)
             out.append(StreamChoice(k, target if target == EE_FRAME else ACPL_PREFIX + target))
         else:
-            out.append(StreamChoice(k, WORLD_FRAME, tuple(skill.frames)))
+            out.append(StreamChoice(k, WORLD_FRAME, tuple(skill.stream_frames)))
     return out
 
 
 def msg_streams(spec: TaskSpec) -> list[list[StreamChoice]]:
     """Every skill's MSG streams, source first."""
-    return [[StreamChoice(k, f) for f in skill.frames] for k, skill in enumerate(spec.skills)]
+    return [[StreamChoice(k, f) for f in skill.stream_frames] for k, skill in enumerate(spec.skills)]

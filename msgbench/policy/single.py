@@ -45,18 +45,18 @@ class SingleStreamPolicy:
     def reset(self, seeds=None) -> None:
         self.generator = rng.for_episodes(self.seed, seeds)
 
-    def predict(self, ee_pose, frames, gripper, *, skill, envs=None) -> Chunk:
+    def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
         B, T = ee_pose.shape[0], self.streams[0].cfg.horizon
-        envs = episode_rows(envs, B)
+        episodes = episode_rows(episodes, B)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         for k in torch.unique(skill).tolist():
             rows = (skill == k).nonzero().flatten()
             model = self.streams[min(k, len(self.streams) - 1)]
-            held = {n: p[rows] for n, p in frames.items()}
-            frame, ee_local, context = stream_inputs(model, ee_pose[rows], held)
+            held_k = {n: p[rows] for n, p in held.items()}
+            frame, ee_local, context = stream_inputs(model, ee_pose[rows], held_k)
             z1, heads = model.sample(ee_local, gripper[rows], steps=self.steps, context=context,
-                                     generator=rng.rows(self.generator, envs[rows]))
+                                     generator=rng.rows(self.generator, episodes[rows]))
             local, gr = model.to_local_poses(z1)
             poses[rows] = g.to_world(local, frame[:, None])
             grip[rows] = binary_gripper(gr)

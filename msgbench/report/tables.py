@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from msgbench.compose.config import COMPOSER_RULES
 from msgbench.frames import EE_FRAME
 from msgbench.provenance import short
 from msgbench.results import DONE, FAILED, cell_dir, collect_table
@@ -31,7 +32,7 @@ ABLATION_OPTIONS = ("prior", "sample_matching", "condition", "mcmc_steps", "step
 
 def multi_object(task: str) -> bool:
     """The paper's split: a multi-object task has a skill that involves two objects."""
-    return any(len([f for f in s.frames if f != EE_FRAME]) >= 2 for s in get_task(task).skills)
+    return any(len([f for f in s.stream_frames if f != EE_FRAME]) >= 2 for s in get_task(task).skills)
 
 
 @dataclasses.dataclass
@@ -69,7 +70,7 @@ class Results:
         self.episodes: dict[str, np.ndarray] = {}
         self.at_end: dict[str, np.ndarray] = {}  # cells whose episodes ran to their budget
         self.scenes: dict[str, np.ndarray] = {}  # each episode's evaluation seed: what pairs two methods
-        self.frames: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
+        self.frame_errors: dict[str, pd.DataFrame] = {}  # keypoint cells: per-episode frame errors
         for key, status in zip(self.table["key"], self.table["status"]):
             if status == DONE:
                 ep = pd.read_parquet(cell_dir(suite_dir, key) / "episodes.parquet")
@@ -78,7 +79,7 @@ class Results:
                 if "success_at_end" in ep and ep["success_at_end"].notna().all():
                     self.at_end[key] = ep["success_at_end"].to_numpy(dtype=float)
                 if "frame_pos_cm" in ep:
-                    self.frames[key] = ep.filter(like="frame_")
+                    self.frame_errors[key] = ep.filter(like="frame_")
         self.variations = list(plan.suite.variations)
 
     @property
@@ -217,19 +218,20 @@ def composer_weighting_table(r: Results, demos: int) -> pd.DataFrame | None:
     weightings = list(dict.fromkeys(m.weighting for m in ms))
     if len(composers) * len(weightings) < 2:
         return None
-    out = {w: {c: r.stat(Method(composer=c, weighting=w).label(), r.tasks, demos).text(with_std=False)
-               if Method(composer=c, weighting=w).label() in r.methods else "" for c in composers}
+    out = {w: {COMPOSER_RULES[c].title: r.stat(Method(composer=c, weighting=w).label(), r.tasks, demos)
+               .text(with_std=False) if Method(composer=c, weighting=w).label() in r.methods else ""
+               for c in composers}
            for w in weightings}
     return pd.DataFrame.from_dict(out, orient="index")
 
 
 def ablation_base(m: Method) -> Method | None:
     """The method an ablation is measured against: the same composer and weighting with
-    every option at its default. As in the paper's Tab. III, "MCMC-matched steps" is
-    flow composition with more steps, so it is measured against flow."""
+    every option at its default, or the composer its rule names (``COMPOSER_RULES``): as in
+    the paper's Tab. III, "MCMC-matched steps" is flow with more steps, measured against flow."""
     if not m.is_msg:
         return None
-    composer = "flow" if m.composer == "mcmc_matched_steps" else m.composer
+    composer = COMPOSER_RULES[m.composer].ablation_base or m.composer
     base = Method(composer=composer, weighting=m.weighting)
     return None if base.label() == m.model_copy(update={"name": None}).label() else base
 
@@ -274,12 +276,12 @@ def frame_error_table(r: Results) -> pd.DataFrame | None:
     """Frame-estimation error of the keypoint methods per task and scene: mean position
     (cm) / rotation (degrees) over every read (fallbacks included: what the policy got),
     the share of reads accepted, and the error of the accepted reads."""
-    if not r.frames:
+    if not r.frame_errors:
         return None
     t = r.table.set_index("key")
     rows: dict[str, dict[str, str]] = {}
-    for key, df in r.frames.items():
-        label = f"{t.loc[key, 'task']} ({t.loc[key, 'frames']})"
+    for key, df in r.frame_errors.items():
+        label = f"{t.loc[key, 'task']} ({t.loc[key, 'frame_source']})"
         rows.setdefault(label, {}).setdefault(t.loc[key, "variation"], [])
         rows[label][t.loc[key, "variation"]].append(df)
     out = {}

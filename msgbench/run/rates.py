@@ -23,8 +23,8 @@ from typing import Any
 
 from msgbench.atomic import write_file
 from msgbench.cache import cache_root
+from msgbench.compose.config import COMPOSER_RULES
 from msgbench.run.stages import batch_size
-from msgbench.tasks.rollout import RolloutConfig
 
 RATES_FILE = "rates.json"
 KEEP = 0.5  # weight of a new measurement against the stored rate (an exponential mean)
@@ -58,10 +58,8 @@ def policy_class(method, model) -> str:
     dims = "x".join(map(str, model.down_dims))
     if not method.is_msg:
         return f"single ode{method.resolved_steps} net{dims}"
-    corrector = f" mcmc{method.mcmc_steps}" if method.composer == "mcmc" else ""
-    matched = f" x{method.mcmc_steps + 1}" if method.composer == "mcmc_matched_steps" else ""
-    family = "ensemble" if method.composer == "ensemble" else "flow"
-    return f"{family}{corrector}{matched} K{method.compose_config().particles} ode{method.resolved_steps} net{dims}"
+    composer = COMPOSER_RULES[method.composer].cost_name(method.mcmc_steps)
+    return f"{composer} K{method.compose_config().particles} ode{method.resolved_steps} net{dims}"
 
 
 def train_class(cfg, train) -> str:
@@ -70,7 +68,7 @@ def train_class(cfg, train) -> str:
 
 
 # ---------------------------------------------------------------- refresh (the driver calls these)
-def record_cell(cell, result: dict[str, Any], model, cache: Path | None = None) -> None:
+def update_eval_rates(cell, result: dict[str, Any], model, cache: Path | None = None) -> None:
     """A finished cell's env and policy timing."""
     timing = result.get("timing") or {}
     if not timing.get("env_steps") or not timing.get("calls"):
@@ -85,7 +83,7 @@ def record_cell(cell, result: dict[str, Any], model, cache: Path | None = None) 
     _save(rates, cache)
 
 
-def record_stream(job, info: dict[str, Any], cache: Path | None = None) -> None:
+def update_train_rate(job, info: dict[str, Any], cache: Path | None = None) -> None:
     if not info.get("steps"):
         return
     rates = load_rates(cache)
@@ -93,7 +91,7 @@ def record_stream(job, info: dict[str, Any], cache: Path | None = None) -> None:
     _save(rates, cache)
 
 
-def record_demos(job, seconds: float, cache: Path | None = None) -> None:
+def update_demo_rate(job, seconds: float, cache: Path | None = None) -> None:
     rates = load_rates(cache)
     _mix(rates.setdefault("demo_s", {}), job.task.name, seconds / max(job.n, 1))
     _save(rates, cache)
@@ -133,7 +131,6 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
         else:
             train += rate * job.train.steps
     evaluation = 0.0
-    horizon = RolloutConfig().exec_horizon
     for cell in cells:
         task = cell.task.name
         env_rate = rates.get("env_steps_per_s", {}).get(task)
@@ -148,8 +145,8 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
         if env_rate is None or steps is None or table is None:
             continue
         episodes = len(cell.eval_seeds)
-        batch = batch_size(cell.eval.get("batch"), episodes, camera=cell.method.frames != "sim")
-        calls = math.ceil(steps / cell.eval.get("exec_horizon", horizon))
+        batch = batch_size(cell.eval.batch, episodes, camera=cell.method.frame_source != "sim")
+        calls = math.ceil(steps / cell.eval.exec_horizon)
         batches = math.ceil(episodes / batch)
         evaluation += episodes * steps / env_rate + batches * calls * call_seconds(table, batch)
     w = max(1, workers)

@@ -34,7 +34,7 @@ from msgbench.run import rates, stages
 from msgbench.run.artefacts import write_folder
 from msgbench.run.progress import PlainProgress
 from msgbench.run.results import EventLog, write_cell, write_failure
-from msgbench.run.stages import evaluate_cell, n_samples
+from msgbench.run.stages import n_samples, run_cell_job
 from msgbench.suite.plan import Cell, Plan, StreamJob
 
 
@@ -83,8 +83,8 @@ class _Driver:
         # Ray retries nothing itself: the driver does (``submit``), and logs each retry
         opts = dict(num_cpus=1, max_retries=0, retry_exceptions=False)
         # simulator stages get a fresh worker process each, so no simulator state leaks
-        self.record = ray.remote(max_calls=1, **opts)(_measured(stages.record_demos))
-        self.train = ray.remote(**opts)(_measured(stages.train_stream))
+        self.record = ray.remote(max_calls=1, **opts)(_measured(stages.run_demo_job))
+        self.train = ray.remote(**opts)(_measured(stages.run_stream_job))
         self.evaluate = ray.remote(max_calls=1, **opts)(_measured(_evaluate_flat))
         self.checksum_seconds = 0.0  # the workers' time in msgbench.checksum, summed
         self.demo_ref: dict[str, Any] = {}
@@ -197,7 +197,7 @@ class _Driver:
             write_folder(out, job.path(self.cache))
             self.log("demos_recorded", ident, task=job.task.name, n=job.n, seconds=seconds,
                      checksum_seconds=checksum_seconds)
-            rates.record_demos(job, worker_seconds, self.cache)
+            rates.update_demo_rate(job, worker_seconds, self.cache)
             self.demos_ready(ident, out)
         elif kind == "streams":
             blob, info = out
@@ -206,7 +206,7 @@ class _Driver:
             self.stream_ref[ident] = self.ray.put(blob)
             self.log("stream_trained", ident, path=str(path), task=job.demos.task.name,
                      skill=job.choice.skill, frame=job.choice.frame, checksum_seconds=checksum_seconds, **info)
-            rates.record_stream(job, info, self.cache)
+            rates.update_train_rate(job, info, self.cache)
         else:  # the worker's own time; ``waited`` adds the time queued behind other tasks
             prov = dict(self.provenance or {}, worker=out.pop("worker", None),
                         wall=dict(started=t0, finished=time.time(), eval_seconds=out.get("seconds"),
@@ -215,7 +215,7 @@ class _Driver:
             self.log("cell_done", ident.key, method=ident.method.label(), task=ident.task.name,
                      success=m["success"], episodes=m["episodes"], seconds=m["eval_seconds"], waited=seconds,
                      checksum_seconds=checksum_seconds)
-            rates.record_cell(ident, out, self.plan.suite.model, self.cache)
+            rates.update_eval_rates(ident, out, self.plan.suite.model, self.cache)
         return kind, ident, None
 
 
@@ -236,7 +236,7 @@ def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
     """Ray resolves only top-level object refs: the streams come flat, and are regrouped here."""
     it = iter(stream_blobs)
     grouped = [[next(it) for _ in skill] for skill in cell.streams]
-    out = evaluate_cell(cell, demo_files, grouped, threads)
+    out = run_cell_job(cell, demo_files, grouped, threads)
     # where the episodes ran, and on what code: a checkout can change during a long run
     out["worker"] = dict(machine=machine(), packages=packages(), threads=threads, git=git_state())
     return out

@@ -37,7 +37,7 @@ from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
 from msgbench.tasks.batch import as_batch
 from msgbench.tasks.env import make_envs
 from msgbench.tasks.recording import get_demos
-from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
+from msgbench.tasks.rollout import LoopTiming, run_episodes
 from msgbench.tasks.scene_meshes import camera_env_kwargs
 from msgbench.viz.record import record_episode
 
@@ -65,7 +65,7 @@ def n_samples(job: StreamJob, demos) -> int:
     return int(s.obs.shape[0])
 
 
-def record_demos(job: DemoJob, threads: int = 1) -> Files:
+def run_demo_job(job: DemoJob, threads: int = 1) -> Files:
     """Record the demo set (ManiSkill physics) and return its folder's files."""
     _threads(threads)
     with tempfile.TemporaryDirectory(prefix="msgbench-demos-") as root:
@@ -73,7 +73,7 @@ def record_demos(job: DemoJob, threads: int = 1) -> Files:
         return read_folder(ds.path)
 
 
-def train_stream(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
+def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
     """Train one stream; returns the checkpoint's bytes and what the record needs."""
     _threads(threads)
     demos = local_demos(job.demos, demo_files)
@@ -96,7 +96,7 @@ def build_policy(cell: Cell, streams, demos):
     starts = None
     if cfg.particles > 1:  # particles' virtual poses are drawn from the demos' EE start poses
         starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
-    return MSGPolicy([list(s) for s in streams], cfg, exec_horizon=cell.eval["exec_horizon"], seed=cell.seed,
+    return MSGPolicy([list(s) for s in streams], cfg, exec_horizon=cell.eval.exec_horizon, seed=cell.seed,
                      start_poses=starts)
 
 
@@ -111,7 +111,7 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files:
         return read_folder(Path(root))
 
 
-def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
+def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
                   threads: int = 1) -> dict[str, Any]:
     """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files."""
     _threads(threads)
@@ -126,18 +126,15 @@ def evaluate_cell(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]]
             skill.append(load_stream(path).to(EVAL_DTYPE))
         streams.append(skill)
     policy = build_policy(cell, streams, demos)
-    ev = cell.eval
-    timeouts = skill_timeouts([d.skill for d in demos.demos], spec.n_skills) if ev["skill_timeouts"] else None
     source, env_kwargs, variation = None, {}, dict(cell.variation_options)
-    if cell.method.frames != "sim":
+    if cell.method.frame_source != "sim":
         source, env_kwargs, variation = keypoint_source(cell, spec, demos)
     seeds = list(cell.eval_seeds)
-    size = batch_size(ev.get("batch"), len(seeds), camera=source is not None)
+    size = batch_size(cell.eval.batch, len(seeds), camera=source is not None)
     camera = bool(cell.trace_camera) and cell.trace_episodes > 0
-    cfg = RolloutConfig(exec_horizon=ev["exec_horizon"], frames=ev["frames"], skill_timeouts=timeouts,
-                        max_steps=ev["max_steps"], stop_on_success=ev.get("stop_on_success", False),
-                        record_objects=True, record_chunks=True, record_scene=True,
-                        record_camera=camera)  # for the traced episodes only (``record=``)
+    cfg = cell.eval.rollout_config(skill_timeouts([d.skill for d in demos.demos], spec.n_skills),
+                                   record_objects=True, record_chunks=True, record_scene=True,
+                                   record_camera=camera)  # for the traced episodes only (``record=``)
     rows, traces, envs, rendered, timing = [], {}, None, False, LoopTiming()
     try:
         for start, stop, render in _batches(len(seeds), size, cell.trace_episodes if camera else 0):
@@ -222,7 +219,7 @@ class MeasuredSource:
                 if j < len(kinds) and kinds[j] == "ground_truth":
                     continue
                 scene, index = env.locate(row)
-                gt = self.spec.frames[name](scene).to(torch.float64)[index]
+                gt = self.spec.frame_readers[name](scene).to(torch.float64)[index]
                 pos, rot = frame_error(poses[j:j + 1].numpy(), gt[None].numpy(), self.symmetry)
                 ok = j < len(kinds) and kinds[j] == "estimate"
                 self.errors.setdefault(row, []).append((float(pos.mean()), float(rot.mean()), ok))
@@ -244,8 +241,9 @@ def keypoint_source(cell: Cell, spec, demos):
     cell's variation, as the suite gives it: the same scene as the ground-truth methods)."""
     p = cell.perception
     camera = CameraConfig()
-    backbone = {"weights": p["dino_weights"]} if cell.method.frames == "dino" and p.get("dino_weights") else None
-    inner = KeypointFrameSource.from_demo(spec, demos.demos[0], cell.method.frames, camera=camera,
+    kind = cell.method.frame_source
+    backbone = {"weights": p["dino_weights"]} if kind == "dino" and p.get("dino_weights") else None
+    inner = KeypointFrameSource.from_demo(spec, demos.demos[0], kind, camera=camera,
                                           variation=dict(p["reference"]), min_confidence=p["min_confidence"],
                                           backbone_options=backbone)
     return MeasuredSource(inner, p["symmetry"]), camera.env_kwargs(), dict(cell.variation_options)

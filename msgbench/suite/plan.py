@@ -22,13 +22,17 @@ from msgbench.policy.priors import PriorConfig
 from msgbench.policy.store import stream_path
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
-from msgbench.suite.schema import RENAMED, Method, Suite, TaskEntry
+from msgbench.suite.schema import EVAL_RENAMED, RENAMED, EvalOptions, Method, Suite, TaskEntry
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.spec import TaskSpec
 
-# method options renamed since cells were first keyed: the key spells them as it did then
+# options renamed since cells were first keyed: the key spells them as it did then
 KEY_NAMES = {new: old for old, new in RENAMED.items()}
+EVAL_KEY_NAMES = {new: old for old, new in EVAL_RENAMED.items()}
+# eval options that are not the rollout's: the seeds (the key holds them apart) and the
+# batch (results do not depend on it)
+EVAL_NOT_KEYED = {"episodes", "split", "batch"}
 
 
 def task_spec(entry: TaskEntry) -> TaskSpec:
@@ -101,7 +105,7 @@ class Cell:
     demos: DemoJob
     streams: tuple[tuple[StreamJob, ...], ...]  # per skill, in the skill's frame order
     eval_seeds: tuple[int, ...]
-    eval: dict[str, Any]
+    eval: EvalOptions
     trace_episodes: int
     variation: str = "default"
     variation_options: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -115,22 +119,23 @@ class Cell:
     def identity(self) -> dict[str, Any]:
         """Exactly what changes the cell's results (not its label, not its traces), with the
         evaluation code's version (``versions.EVAL_VERSION``). Options at their defaults that
-        came later (frames, variation) stay out, and so do options the method never reads
+        came later (frame_source, variation) stay out, and so do options the method never reads
         (a change of their defaults keeps its key); renamed options keep the name they were
         first keyed under (``KEY_NAMES``), so earlier keys hold."""
         dump = self.method.model_dump(exclude={"name", *self.method.unused_options})
         method = {KEY_NAMES.get(k, k): v for k, v in dump.items()}
         method[KEY_NAMES["steps"]] = self.method.resolved_steps  # the default and the same number given: one cell
-        if method["frames"] == "sim":
-            del method["frames"]
+        if method[KEY_NAMES["frame_source"]] == "sim":
+            del method[KEY_NAMES["frame_source"]]
+        rollout = {EVAL_KEY_NAMES.get(k, k): v for k, v in self.eval.model_dump(exclude=EVAL_NOT_KEYED).items()}
         out = dict(code=versions.EVAL_VERSION, task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
                    method=method,
                    streams=[[s.id for s in skill] for skill in self.streams],
-                   eval={k: v for k, v in self.eval.items() if k != "batch"},  # results do not depend on it
+                   eval=rollout,
                    eval_seeds=[self.eval_seeds[0], len(self.eval_seeds)])
         if self.variation_options:
             out["variation"] = self.variation_options
-        if self.method.frames != "sim":
+        if self.method.frame_source != "sim":
             out["perception"] = self.perception
         return out
 
@@ -142,9 +147,10 @@ class Cell:
                     particles=m.compose_config().particles if m.is_msg else 1,
                     options={**m.model_dump(exclude={"name", "baseline", "composer", "weighting", "particles"}),
                              "steps": m.resolved_steps},
-                    eval=self.eval, eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
+                    eval=self.eval.model_dump(exclude={"episodes", "split"}),
+                    eval_seeds=[self.eval_seeds[0], self.eval_seeds[-1]],
                     demo_key=self.demos.key, variation=self.variation, variation_options=self.variation_options,
-                    frames=m.frames)
+                    frame_source=m.frame_source)
 
 
 @dataclasses.dataclass
@@ -162,7 +168,7 @@ class Plan:
 def stream_config(suite: Suite, method: Method) -> StreamConfig:
     return StreamConfig(horizon=suite.model.horizon, net=NetConfig(down_dims=tuple(suite.model.down_dims)),
                         prior=PriorConfig(kind=method.prior), condition=method.condition,
-                        frame_rule=suite.eval.frames)
+                        frame_rule=suite.eval.frame_rule)
 
 
 def method_choices(spec: TaskSpec, method: Method) -> list[list[StreamChoice]]:
@@ -174,7 +180,6 @@ def method_choices(spec: TaskSpec, method: Method) -> list[list[StreamChoice]]:
 def make_plan(suite: Suite) -> Plan:
     start = EVAL_SEED_START if suite.eval.split == "test" else VAL_SEED_START
     eval_seeds = tuple(range(start, start + suite.eval.episodes))
-    eval_opts = suite.eval.model_dump(exclude={"episodes", "split"})
     cells, demo_jobs, stream_jobs = [], {}, {}
     for entry in suite.tasks:
         spec = task_spec(entry)
@@ -195,7 +200,7 @@ def make_plan(suite: Suite) -> Plan:
                     # exclude_none: an unset option (dino_weights) keeps the keys it came after
                     for vname, voptions in suite.variations.items():
                         cells.append(Cell(suite.name, entry, n, seed, method, dj, tuple(skills), eval_seeds,
-                                          eval_opts, suite.traces.episodes, vname, dict(voptions),
+                                          suite.eval, suite.traces.episodes, vname, dict(voptions),
                                           suite.perception.model_dump(exclude_none=True),
                                           suite.traces.camera))
     return Plan(suite, cells, demo_jobs, stream_jobs)

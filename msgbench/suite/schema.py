@@ -8,27 +8,39 @@ an MSG composition (composer x weighting plus the options of the paper's ablatio
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from msgbench.compose.config import COMPOSERS, CORRECTOR_STEPS, DEFAULT_PARTICLES, ComposeConfig, default_steps
+from msgbench.compose.config import (
+    COMPOSER_RULES,
+    COMPOSERS,
+    CORRECTOR_OPTIONS,
+    CORRECTOR_STEPS,
+    DEFAULT_PARTICLES,
+    ComposeConfig,
+    default_steps,
+)
 from msgbench.compose.weights import WEIGHTINGS
-from msgbench.policy.api import EXEC_HORIZON
+from msgbench.frames import FRAME_RULES
 from msgbench.policy.baselines import BASELINES
 from msgbench.policy.flow import STEPS
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.tasks.registry import UnknownTaskError, get_task
-from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
+from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START, RolloutConfig
 from msgbench.tasks.variation import Variation
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 # where the defaults of the methods, the model and training come from
-COMPOSE, STREAM, TRAIN = ComposeConfig(), StreamConfig(), TrainConfig()
-RENAMED = {"ode_steps": "steps", "conditioning": "condition"}  # old method option -> its name now
+COMPOSE, STREAM, TRAIN, ROLLOUT = ComposeConfig(), StreamConfig(), TrainConfig(), RolloutConfig()
+# old option name -> its name now, per section; a suite that gives an old name is refused
+# with the new one, and cell keys spell the option as it was first keyed (suite.plan)
+RENAMED = {"ode_steps": "steps", "conditioning": "condition", "frames": "frame_source"}  # methods
+EVAL_RENAMED = {"frames": "frame_rule"}  # eval
 DEMO_TRIES = 3  # demo recording tries up to 3 n seeds for n successes (tasks.recording.record_demos)
 
 Composer = Literal[COMPOSERS]  # type: ignore[valid-type]
@@ -72,6 +84,15 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def refuse_renamed(v: Any, renamed: dict[str, str]) -> Any:
+    """A mapping that gives an option by an old name: refused, naming the new one."""
+    if isinstance(v, dict):
+        for old, new in renamed.items():
+            if old in v:
+                raise FieldError((old,), f"{old} is now called {new}: write {new}: {v[old]}")
+    return v
+
+
 class Method(Strict):
     """One evaluated method. Stream options (prior, condition) change the trained streams;
     the others change only the composition. Each option has the name and the default of
@@ -91,17 +112,13 @@ class Method(Strict):
                               f"{CORRECTOR_STEPS} under mcmc and mcmc_matched_steps")
     eta: float = Field(COMPOSE.eta, gt=0)
     normalise_weights: bool = COMPOSE.normalise_weights
-    frames: Literal["sim", "sift", "dino"] = Field(
+    frame_source: Literal["sim", "sift", "dino"] = Field(
         "sim", description="object frames at evaluation: the simulator's, or keypoints with this backbone")
 
     @model_validator(mode="before")
     @classmethod
     def _renamed(cls, v: Any) -> Any:
-        if isinstance(v, dict):
-            for old, new in RENAMED.items():
-                if old in v:
-                    raise FieldError((old,), f"{old} is now called {new}: write {new}: {v[old]}")
-        return v
+        return refuse_renamed(v, RENAMED)
 
     @model_validator(mode="after")
     def _one_kind(self) -> Method:
@@ -124,11 +141,11 @@ class Method(Strict):
 
     @property
     def unused_options(self) -> set[str]:
-        """Options this method never reads: a baseline composes nothing, only mcmc takes eta,
-        and only the corrector and its matched-steps ablation take mcmc_steps."""
+        """Options this method never reads: a baseline composes nothing, and a composer reads
+        only the corrector options its rule names (``COMPOSER_RULES``)."""
         if not self.is_msg:
-            return {"sample_matching", "mcmc_steps", "eta", "normalise_weights"}
-        return {"mcmc": set(), "mcmc_matched_steps": {"eta"}}.get(self.composer, {"mcmc_steps", "eta"})
+            return {"sample_matching", "normalise_weights", *CORRECTOR_OPTIONS}
+        return set(CORRECTOR_OPTIONS) - set(COMPOSER_RULES[self.composer].reads)
 
     @property
     def resolved_steps(self) -> int:
@@ -216,18 +233,33 @@ class ModelOptions(Strict):
 
 
 class EvalOptions(Strict):
-    """split: test (seeds from 10_000) or val (seeds from 5_000, for tuning)."""
+    """split: test (seeds from 10_000) or val (seeds from 5_000, for tuning). The rollout's
+    options take their defaults from ``RolloutConfig`` (``rollout_config`` builds it)."""
 
     episodes: int = Field(30, ge=1)
     split: Literal["test", "val"] = "test"
-    exec_horizon: int = Field(EXEC_HORIZON, ge=1)
-    max_steps: int | None = Field(None, ge=1, description="cap on env steps; default: the task's budget")
-    frames: Literal["skill_start", "every_chunk"] = "skill_start"
-    skill_timeouts: bool = True
-    stop_on_success: bool = Field(False, description="end an episode at its first success: fewer steps, but "
-                                  "success at the end (the episode's last step) is then not measured")
+    exec_horizon: int = Field(ROLLOUT.exec_horizon, ge=1)
+    max_steps: int | None = Field(ROLLOUT.max_steps, ge=1, description="cap on env steps; default: the task's budget")
+    frame_rule: Literal[FRAME_RULES] = Field(  # type: ignore[valid-type]
+        ROLLOUT.frame_rule, description="when held object frames are read: at each skill's start, or at every chunk")
+    skill_timeouts: bool = Field(True, description="end a skill that overruns twice its longest demo")
+    stop_on_success: bool = Field(ROLLOUT.stop_on_success, description="end an episode at its first success: "
+                                  "fewer steps, but success at the end (the episode's last step) is then not "
+                                  "measured")
     batch: int | None = Field(None, ge=1, description="episodes run together in one worker; default: all the "
                               "cell's episodes, capped (run.stages.MAX_BATCH). Results do not depend on it")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, v: Any) -> Any:
+        return refuse_renamed(v, EVAL_RENAMED)
+
+    def rollout_config(self, skill_timeouts: Sequence[int] | None = None, **record: bool) -> RolloutConfig:
+        """The rollout loop's options: these, the per-skill budgets (when ``skill_timeouts``
+        is on) and the ``record_*`` flags of the traces."""
+        return RolloutConfig(exec_horizon=self.exec_horizon, frame_rule=self.frame_rule,
+                             skill_timeouts=skill_timeouts if self.skill_timeouts else None,
+                             max_steps=self.max_steps, stop_on_success=self.stop_on_success, **record)
 
 
 class TraceOptions(Strict):

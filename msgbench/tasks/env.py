@@ -109,7 +109,7 @@ def root_pose(env) -> torch.Tensor:
 def read_frames(spec: TaskSpec, env) -> dict[str, torch.Tensor]:
     """Every frame's world pose now, EE included: name -> (B, 7) float64."""
     out = {EE_FRAME: tcp_pose(env)}
-    for name, reader in spec.frames.items():
+    for name, reader in spec.frame_readers.items():
         out[name] = reader(env).to(DTYPE)
     return out
 

@@ -32,7 +32,7 @@ class _StepLog:
 
     def __init__(self, spec: TaskSpec, env):
         self._read = lambda: (tcp_pose(env), read_objects(spec, env), read_frames(spec, env))
-        self.ee, self.objects, self.frames = [], {n: [] for n in spec.objects}, {n: [] for n in spec.frames}
+        self.ee, self.objects, self.frames = [], {n: [] for n in spec.objects}, {n: [] for n in spec.frame_readers}
         self.targets: list[np.ndarray] = []
         self.record()
 

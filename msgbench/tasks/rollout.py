@@ -52,7 +52,7 @@ class SimFrameSource:
 
     def read(self, envs, names: Sequence[str], rows: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
         envs = as_batch(envs)
-        return {n: envs.read(self.spec.frames[n], rows).to(DTYPE) for n in names}
+        return {n: envs.read(self.spec.frame_readers[n], rows).to(DTYPE) for n in names}
 
 
 @dataclasses.dataclass
@@ -65,9 +65,9 @@ class RolloutConfig:
 
     exec_horizon: int = EXEC_HORIZON
     switch_threshold: float = 0.95
-    frames: str = "skill_start"
+    frame_rule: str = FRAME_RULES[0]  # when held object frames are read (msgbench.frames)
     skill_timeouts: Sequence[int] | None = None
-    stop_on_success: bool = True
+    stop_on_success: bool = False  # True: fewer steps, but success at the end is not measured
     max_steps: int | None = None
     record_objects: bool = False  # traces: world poses of the skills' frames at every step
     record_chunks: bool = False  # traces: every predicted chunk (poses, gripper, progress)
@@ -75,8 +75,8 @@ class RolloutConfig:
     record_camera: bool = False  # traces: a camera image at every step (an env made with a render backend)
 
     def __post_init__(self) -> None:
-        if self.frames not in FRAME_RULES:
-            raise ValueError(f"frames must be one of {FRAME_RULES}, got {self.frames!r}")
+        if self.frame_rule not in FRAME_RULES:
+            raise ValueError(f"frame_rule must be one of {FRAME_RULES}, got {self.frame_rule!r}")
         if self.exec_horizon < 1:
             raise ValueError(f"exec_horizon must be >= 1, got {self.exec_horizon}")
 
@@ -146,7 +146,7 @@ class LoopTiming:
 
 
 def _frame_names(spec: TaskSpec) -> list[str]:
-    return [f for f in spec.frames if any(f in s.frames for s in spec.skills)]
+    return [f for f in spec.frame_readers if any(f in s.stream_frames for s in spec.skills)]
 
 
 def _row(diagnostics: Diagnostics | None, j: int) -> Diagnostics | None:
@@ -260,12 +260,12 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     t = 0  # envs run in lockstep: every running env has taken t steps
     while t < max_steps and bool(active.any()):
         rows = torch.nonzero(active).flatten()
-        if config.frames == "every_chunk":
+        if config.frame_rule == "every_chunk":
             for name, pose in source.read(envs, names, rows.tolist()).items():
                 held[name][rows] = pose
         tp = time.perf_counter()
         chunk = policy.predict(ee[rows], {n: p[rows] for n, p in held.items()}, grip[rows],
-                               skill=skill[rows].clone(), envs=rows)
+                               skill=skill[rows].clone(), episodes=rows)
         clocks.policy += time.perf_counter() - tp
         clocks.calls += 1
         clocks.rows += len(rows)
@@ -338,7 +338,7 @@ def _objects(spec: TaskSpec, envs, names: list[str], recs: list[_Record], rows: 
     out: dict = {b: None for b in rows}
     wanted = [b for b in rows if recs[b].objects is not None]
     if wanted:
-        poses = {n: envs.read(spec.frames[n], wanted).to(DTYPE) for n in names}
+        poses = {n: envs.read(spec.frame_readers[n], wanted).to(DTYPE) for n in names}
         out.update({b: {n: p[j] for n, p in poses.items()} for j, b in enumerate(wanted)})
     return out
 

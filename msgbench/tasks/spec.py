@@ -25,13 +25,13 @@ Expert = Callable[["Motion"], None]
 
 @dataclasses.dataclass(frozen=True)
 class Skill:
-    """One phase of a task. frames: the stream frames, source first, then target(s)."""
+    """One phase of a task. stream_frames: its streams' frames, source first, then target(s)."""
 
     name: str
-    frames: tuple[str, ...]
+    stream_frames: tuple[str, ...]
 
     def __post_init__(self) -> None:
-        if not self.frames:
+        if not self.stream_frames:
             raise ValueError(f"skill {self.name!r} needs at least one frame")
 
 
@@ -44,7 +44,7 @@ class TaskSpec:
         env_id: the ManiSkill env id, e.g. "PickCube-v1".
         max_episode_steps: the step budget of demos and evaluation episodes.
         objects: the task's objects, whose world poses are stored per demo step.
-        frames: frame name -> reader of its world pose. "EE" is implicit.
+        frame_readers: frame name -> reader of its world pose. "EE" is implicit.
         skills: the skills in order, each with its stream frames.
         expert: the scripted expert.
         expert_version: bump when the expert changes; part of the demo cache key.
@@ -61,7 +61,7 @@ class TaskSpec:
     env_id: str
     max_episode_steps: int
     objects: tuple[str, ...]
-    frames: Mapping[str, FrameReader]
+    frame_readers: Mapping[str, FrameReader]
     skills: tuple[Skill, ...]
     expert: Expert
     expert_version: int = 1
@@ -73,9 +73,9 @@ class TaskSpec:
     size_attrs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        known = set(self.frames) | {EE_FRAME}
+        known = set(self.frame_readers) | {EE_FRAME}
         for skill in self.skills:
-            unknown = [f for f in skill.frames if f not in known]
+            unknown = [f for f in skill.stream_frames if f not in known]
             if unknown:
                 raise ValueError(
                     f"task {self.name}: skill {skill.name!r} uses unknown frames {unknown}; "

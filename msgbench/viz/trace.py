@@ -196,7 +196,7 @@ class EpisodeTrace:
         for c, chunk in enumerate(episode.chunks or []):
             composed[c], composed_grip[c] = _np(chunk.poses[0]), _np(chunk.gripper[0])
             progress[c] = _np(chunk.progress[0])
-        n_frames = [len(s.frames) for s in spec.skills]
+        n_frames = [len(s.stream_frames) for s in spec.skills]
         F_call = np.array([_n_streams(d, n_frames[k]) for d, k in zip(diags, call_skill)], dtype=np.int64)
         F = max(1, int(F_call.max(initial=1)))
         K = max((d.particles.shape[1] for d in diags if d is not None and d.particles is not None), default=0)
@@ -324,8 +324,8 @@ def _labels(spec, given, F_call: np.ndarray, call_skill: np.ndarray) -> list[lis
             out.append([str(x) for x in given[k]])
             continue
         seen = F_call[call_skill == k]
-        f = int(seen.max()) if len(seen) else len(s.frames)
-        out.append(list(s.frames) if f == len(s.frames) else [f"stream{i}" for i in range(f)])
+        f = int(seen.max()) if len(seen) else len(s.stream_frames)
+        out.append(list(s.stream_frames) if f == len(s.stream_frames) else [f"stream{i}" for i in range(f)])
     return out
 
 

@@ -125,7 +125,7 @@ SPEC = TaskSpec(
     env_id="StackPyramid-v1",
     max_episode_steps=300,
     objects=("cubeA", "cubeB", "cubeC"),
-    frames={"cubeA": actor("cubeA"), "cubeB": actor("cubeB"), "cubeC": actor("cubeC")},
+    frame_readers={"cubeA": actor("cubeA"), "cubeB": actor("cubeB"), "cubeC": actor("cubeC")},
     skills=(
         Skill("graspA", (EE_FRAME, "cubeA")),
         Skill("placeA", ("cubeA", "cubeB")),
