@@ -21,6 +21,7 @@ from msgbench.policy.flow import STEPS
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
+from msgbench.suite import strict
 from msgbench.tasks.registry import UnknownTaskError, get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.variation import Variation
@@ -69,7 +70,19 @@ def _check_machine(info: ValidationInfo) -> bool:
 
 
 class Strict(BaseModel):
+    """No unknown fields, and no silent conversions: a bool is not an int, nor text a number
+    (``suite.strict``)."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strict_scalars(cls, v: Any, info: ValidationInfo) -> Any:
+        try:
+            strict.check(cls.model_fields[info.field_name].annotation, v)
+        except strict.ScalarError as e:
+            raise FieldError(e.loc, str(e)) from None
+        return v
 
 
 class Method(Strict):
