@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
 from msgbench.provenance import provenance
 from msgbench.results import DONE, collect_table
+from msgbench.run.lock import LockHeld, RunLock
 from msgbench.run.runner import run_plan
 from msgbench.stats import wilson_interval
 from msgbench.suite.loader import SuiteError, load_suite
@@ -118,7 +120,12 @@ def main() -> None:
                  "only (set eval: {split: val})")
     plan = make_plan(suite)
     suite_dir = args.results / suite.name
-    summary = run_plan(plan, suite_dir, workers=args.workers, threads=args.threads)
+    try:  # one writer per results folder, as `msgbench run` takes it
+        lock = RunLock(suite_dir).acquire(command=shlex.join(sys.argv))
+    except LockHeld as e:
+        sys.exit(f"error: {e}")
+    with lock:
+        summary = run_plan(plan, suite_dir, workers=args.workers, threads=args.threads)
     table = collect_table(suite_dir, plan)
     tasks = [t.name for t in suite.tasks]
     groups = grid_groups(list(suite.methods))

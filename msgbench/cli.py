@@ -298,35 +298,47 @@ def run(
     Artefacts are cached by content key and written atomically, so a rerun (after Ctrl-C,
     a crash or kill -9) resumes and redoes nothing that finished. Failed tasks are
     retried, then recorded with their traceback, and the suite goes on. Results go to
-    results/<suite>/; then `msgbench report <suite>` writes the tables and plots.
+    results/<suite>/; then `msgbench report <suite>` writes the tables and plots. One run
+    at a time writes a results folder: another `msgbench run` into it exits 2 at once,
+    naming the run that holds it (a killed run holds nothing).
     """
     import signal
 
-    from msgbench.run.runner import run_plan
-    from msgbench.run.status import print_status
-    from msgbench.suite.plan import make_plan
-    from msgbench.term import make_console
+    from msgbench.run.lock import LockHeld, RunLock
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
-    console = make_console()
-    plan = make_plan(s)
-    # a shell starts background jobs (`nohup msgbench run ... &`) with SIGINT ignored, and
-    # Python keeps it so: honour it anyway, so `kill -INT <pid>` stops a run as Ctrl-C does
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    command = _run_command(suite, tasks, seeds, episodes, batch)
+    try:  # one writer per results folder, from before the first step to the end
+        lock = RunLock(results / s.name).acquire(command=command)
+    except LockHeld as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     try:
-        summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
-                           console=console, progress=progress,
-                           command=_run_command(suite, tasks, seeds, episodes, batch))
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/yellow]: finished artefacts are kept; rerun the same "
-                      "command to resume")
-        raise typer.Exit(130) from None
-    print_status(plan, results / s.name, console)
-    console.print(f"{summary.done} cells run, {summary.skipped} already done, {summary.failed} failed, "
-                  f"in {summary.seconds:.0f} s ({summary.workers} workers x {summary.threads} torch threads)")
-    console.print(f"next: msgbench report {s.name}")
-    if summary.failed:
-        raise typer.Exit(1)
+        from msgbench.run.runner import run_plan
+        from msgbench.run.status import print_status
+        from msgbench.suite.plan import make_plan
+        from msgbench.term import make_console
+
+        console = make_console()
+        plan = make_plan(s)
+        # a shell starts background jobs (`nohup msgbench run ... &`) with SIGINT ignored, and
+        # Python keeps it so: honour it anyway, so `kill -INT <pid>` stops a run as Ctrl-C does
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            summary = run_plan(plan, results / s.name, workers=workers, address=address, threads=threads,
+                               console=console, progress=progress, command=command)
+        except KeyboardInterrupt:
+            console.print("[yellow]interrupted[/yellow]: finished artefacts are kept; rerun the same "
+                          "command to resume")
+            raise typer.Exit(130) from None
+        print_status(plan, results / s.name, console)
+        console.print(f"{summary.done} cells run, {summary.skipped} already done, {summary.failed} failed, "
+                      f"in {summary.seconds:.0f} s ({summary.workers} workers x {summary.threads} torch threads)")
+        console.print(f"next: msgbench report {s.name}")
+        if summary.failed:
+            raise typer.Exit(1)
+    finally:
+        lock.release()
 
 
 @app.command()
@@ -340,14 +352,20 @@ def status(
     """Progress of a suite, read from its results files alone (no Ray, no simulator).
 
     Give the same --tasks/--seeds/--episodes as to `msgbench run`: episodes are part of
-    a cell's key, so a 20-episode run is not progress on a 30-episode suite.
+    a cell's key, so a 20-episode run is not progress on a 30-episode suite. Says which
+    run, if any, is writing the results now (status never waits for it).
     """
+    from msgbench.run.lock import describe, holder
     from msgbench.run.status import print_status
     from msgbench.suite.plan import make_plan
     from msgbench.term import make_console
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
-    print_status(make_plan(s), results / s.name, make_console())
+    console = make_console()
+    print_status(make_plan(s), results / s.name, console)
+    running = holder(results / s.name)
+    if running is not None:
+        console.print(f"running now: {describe(running)}", markup=False, highlight=False)
 
 
 @app.command()
