@@ -62,8 +62,8 @@ def test_plain_progress_lines():
     with p.bar:
         assert lines[-1] == "[     0 s] started: demos 0/1, streams 0/2, cells 1/4, 0 failed; ETA ?"
         now[0] = 30.0
-        p.advance("demos")  # 1 of this run's 6 jobs in 30 s: 150 s left
-        assert lines[-1] == "[    30 s] demos 1/1: demos 1/1, streams 0/2, cells 1/4, 0 failed; ETA 2m 30s"
+        p.advance("demos")  # no rates, nothing measured: unknown (tests/test_eta.py has the ETA)
+        assert lines[-1] == "[    30 s] demos 1/1: demos 1/1, streams 0/2, cells 1/4, 0 failed; ETA ?"
         p.describe({"streams": 2})
         now[0] = 89.0
         p.describe({"streams": 2})

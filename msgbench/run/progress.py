@@ -6,16 +6,18 @@ and at least once a ``every`` seconds in between::
 
     [  312 s] cells 3/6 (1 failed): demos 1/1, streams 4/4, cells 3/6 (2 running), 1 failed; ETA 5m 10s
 
-The ETA extrapolates the share of this run's jobs finished so far (demos, streams and
-cells counted alike) over the time spent; it is ``?`` until a job has finished.
+The ETA is :class:`msgbench.run.eta.Eta`'s: every job's expected seconds from the
+measured rates (those ``msgbench validate`` adds up), corrected by how long the finished
+jobs took; ``>= 5m 10s`` where some job has no rate yet, ``?`` where no job's time is known.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
-KINDS = ("demos", "streams", "cells")
+from msgbench.run.eta import KINDS, Eta
 
 
 def format_seconds(s: float) -> str:
@@ -27,12 +29,20 @@ def format_seconds(s: float) -> str:
     return f"{s // 3600}h {s % 3600 // 60:02d}m"
 
 
+def format_clock(s: float) -> str:
+    """``h:mm:ss``, as the live display writes times."""
+    s = max(0, int(round(s)))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
 class PlainProgress:
     """Progress of demos, streams and cells as plain, flushed lines.
 
-    The interface is the runner's progress display's: ``advance(kind)``, ``fail(kind)``,
-    ``describe(running)`` (called on every loop of the driver), and use as a context
-    manager (``with progress.bar:``), which prints a first and a last line.
+    The interface is the runner's progress display's: ``start(kind, ident)`` (a job
+    submitted), ``advance(kind, ident)`` and ``fail(kind, ident)`` (a job done, found
+    cached, or failed), ``describe(running)`` (called on every loop of the driver), and use
+    as a context manager (``with progress.bar:``), which prints a first and a last line.
+    ``ident``: a demo set's key, a stream's id, a cell (or its key).
 
     Args:
         write: prints one line (e.g. ``print`` with flush).
@@ -40,10 +50,11 @@ class PlainProgress:
         done_cells: cells already done before this run (counted in the cells' total).
         every: the longest gap between two lines (seconds).
         clock: seconds, monotonic (for tests).
+        eta: the run's jobs and their expected seconds (default: jobs without rates).
     """
 
     def __init__(self, write: Callable[[str], None], totals: dict[str, int], done_cells: int = 0,
-                 every: float = 60.0, clock: Callable[[], float] = time.monotonic):
+                 every: float = 60.0, clock: Callable[[], float] = time.monotonic, eta: Eta | None = None):
         self.write, self.every, self.clock = write, float(every), clock
         self.totals = {k: int(totals.get(k, 0)) for k in KINDS}
         self.done = {k: 0 for k in KINDS}
@@ -51,6 +62,8 @@ class PlainProgress:
         self.skipped_cells = int(done_cells)
         self.failed = {k: 0 for k in KINDS}
         self.running: dict[str, int] = {}
+        left = dict(self.totals, cells=self.totals["cells"] - self.skipped_cells)
+        self.estimate = eta if eta is not None else Eta.of_counts(left, clock=clock)
         self.t0 = self.last = clock()
         self.bar = self  # the runner enters ``progress.bar``
 
@@ -68,11 +81,16 @@ class PlainProgress:
         if self.running.get(kind):
             self.running[kind] -= 1  # until the driver's next describe
 
-    def advance(self, kind: str) -> None:
+    def start(self, kind: str, ident: Any) -> None:
+        self.estimate.start(kind, ident)
+
+    def advance(self, kind: str, ident: Any = None) -> None:
+        self.estimate.finish(kind, ident)
         self._finished(kind)
         self.emit(f"{kind} {self.done[kind]}/{self.totals[kind]}")
 
-    def fail(self, kind: str) -> None:
+    def fail(self, kind: str, ident: Any = None) -> None:
+        self.estimate.finish(kind, ident, failed=True)
         self._finished(kind)
         self.failed[kind] += 1
         self.emit(f"{kind} {self.done[kind]}/{self.totals[kind]} (1 failed)")
@@ -82,13 +100,9 @@ class PlainProgress:
         if self.clock() - self.last >= self.every:
             self.emit("running")
 
-    def eta(self) -> float | None:
-        """Seconds left, or None before the first finished job."""
-        total = sum(self.totals.values()) - self.skipped_cells
-        done = sum(self.done.values()) - self.skipped_cells
-        if done <= 0 or total <= 0:
-            return None
-        return (self.clock() - self.t0) * (total - done) / done
+    def eta(self) -> str:
+        """The time left as the line writes it: ``5m 10s``, ``>= 5m 10s`` or ``?``."""
+        return self.estimate.remaining().text(format_seconds)
 
     def line(self, event: str) -> str:
         parts = []
@@ -97,9 +111,8 @@ class PlainProgress:
             extra += [f"{self.failed[k]} failed"] if self.failed[k] else []
             parts.append(f"{k} {self.done[k]}/{self.totals[k]}" + (f" ({', '.join(extra)})" if extra else ""))
         failed = sum(self.failed.values())
-        eta = self.eta()
         finished = all(self.done[k] >= self.totals[k] for k in KINDS)
-        tail = "" if finished else f"; ETA {format_seconds(eta) if eta is not None else '?'}"
+        tail = "" if finished else f"; ETA {self.eta()}"
         return (f"[{self.clock() - self.t0:6.0f} s] {event}: {', '.join(parts)}, {failed} failed{tail}")
 
     def emit(self, event: str) -> None:

@@ -32,7 +32,8 @@ from msgbench.provenance import git_state, machine, packages, provenance
 from msgbench.results import CORRUPT, DONE, RETRY_EVENT, cell_dir, cell_status, collect_table, verify_cell
 from msgbench.run import rates, stages
 from msgbench.run.artefacts import write_folder
-from msgbench.run.progress import PlainProgress
+from msgbench.run.eta import Eta
+from msgbench.run.progress import PlainProgress, format_clock
 from msgbench.run.results import EventLog, write_cell, write_failure
 from msgbench.run.stages import evaluate_cell, n_samples
 from msgbench.suite.plan import Cell, Plan, StreamJob
@@ -99,6 +100,7 @@ class _Driver:
     def submit(self, kind: str, ident: Any, call, attempt: int = 0) -> None:
         """Start ``call()`` (a Ray ``.remote`` call) as attempt ``attempt`` of a task."""
         self.pending[call()] = (kind, ident, time.time(), attempt, call)
+        self.progress.start(kind, ident)
 
     def corrupt(self, kind: str, ident: str, path: Path, error: str) -> None:
         """A damaged cache entry: logged with the file it names, removed, made again."""
@@ -118,7 +120,7 @@ class _Driver:
                     self.corrupt("demos", key, path, str(e))
                 else:
                     self.demos_ready(key, files)
-                    self.progress.advance("demos")
+                    self.progress.advance("demos", key)
                     continue
             self.submit("demos", key, lambda job=job: self.record.remote(job, self.threads))
 
@@ -149,7 +151,7 @@ class _Driver:
                 else:
                     self.stream_ref[job.id] = self.ray.put(blob)
                     self.log("stream_cached", job.id, path=str(path))
-                    self.progress.advance("streams")
+                    self.progress.advance("streams", job.id)
                     continue
             self.submit("streams", job.id, lambda job=job: self.train.remote(job, self.demo_ref[job.demos.key],
                                                                              self.threads))
@@ -245,34 +247,40 @@ def _evaluate_flat(cell: Cell, threads: int, demo_files, *stream_blobs):
 class _Progress:
     """A rich progress display of demos, streams and cells (done / running / failed, ETA)."""
 
-    def __init__(self, console, totals: dict[str, int], done_cells: int, enabled: bool):
+    def __init__(self, console, totals: dict[str, int], done_cells: int, enabled: bool, eta: Eta):
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
             Progress,
             TextColumn,
             TimeElapsedColumn,
-            TimeRemainingColumn,
         )
 
         self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                            TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
                             console=console, disable=not enabled, transient=False)
-        self.ids = {k: self.bar.add_task(k, total=v) for k, v in totals.items()}
+        self.ids = {k: self.bar.add_task(k, total=v, eta="-:--:--") for k, v in totals.items()}
         self.bar.update(self.ids["cells"], completed=done_cells)
         self.failed = {k: 0 for k in totals}
+        self.eta = eta
 
-    def advance(self, kind: str) -> None:
+    def start(self, kind: str, ident) -> None:
+        self.eta.start(kind, ident)
+
+    def advance(self, kind: str, ident=None) -> None:
+        self.eta.finish(kind, ident)
         self.bar.advance(self.ids[kind])
 
-    def fail(self, kind: str) -> None:
+    def fail(self, kind: str, ident=None) -> None:
+        self.eta.finish(kind, ident, failed=True)
         self.failed[kind] += 1
         self.bar.advance(self.ids[kind])
 
     def describe(self, running: dict[str, int]) -> None:
+        left = self.eta.remaining()  # each row: until its kind and those before it are done
         for kind, tid in self.ids.items():
             extra = [f"{running.get(kind, 0)} running"] + ([f"{self.failed[kind]} failed"] if self.failed[kind] else [])
-            self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})")
+            self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})", eta=left.text(format_clock, kind))
 
 
 def _write_suite_json(plan: Plan, suite_dir: Path, prov: dict[str, Any]) -> None:
@@ -316,11 +324,13 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     streams = {j.id: j for c in todo for s in c.streams for j in s}
     demo_keys = {c.demos.key for c in todo}
     totals = dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells))
+    eta = Eta.for_run(plan, todo, [plan.demo_jobs[k] for k in sorted(demo_keys)], list(streams.values()),
+                      rates.load_rates(cache), workers, cache)
     if progress and not console.is_terminal:  # a log or a pipe: plain lines, no live display
         bar = PlainProgress(lambda line: console.print(line, markup=False, highlight=False, soft_wrap=True),
-                            totals, skipped)
+                            totals, skipped, eta=eta)
     else:
-        bar = _Progress(console, totals, skipped, progress)
+        bar = _Progress(console, totals, skipped, progress, eta)
     log("run_start", plan.suite.name, cells=len(plan.cells), todo=len(todo), workers=workers, threads=threads,
         address=address)
     done = failed = 0
@@ -338,7 +348,7 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
                     if why is not None:
                         write_failure(suite_dir, cell, "dependency", why)
                         log("cell_failed", cell.key, method=cell.method.label(), task=cell.task.name, error=why)
-                        bar.fail("cells")
+                        bar.fail("cells", cell)
                         failed += 1
                     elif d.cell_ready(cell):
                         d.start_cell(cell)
@@ -360,11 +370,11 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
                         continue
                     kind, ident, err = finished
                     if err is None:
-                        bar.advance(kind)
+                        bar.advance(kind, ident)
                         done += kind == "cells"
                         continue
                     text = _error_text(err)
-                    bar.fail(kind)
+                    bar.fail(kind, ident)
                     if kind == "cells":
                         write_failure(suite_dir, ident, "evaluate", text)
                         log("cell_failed", ident.key, method=ident.method.label(), task=ident.task.name, error=text)
