@@ -512,5 +512,34 @@ def view(
         viewer.stop()
 
 
+def _reflow(text: str) -> str:
+    """Help text from a docstring: each paragraph (paragraphs are separated by blank lines)
+    joined into one line, so the help page wraps it to the terminal's width instead of
+    keeping the source's line breaks. A paragraph with a list item ("- ", "* ", "1. "), an
+    indented line or click's \\b marker is a block and keeps its lines."""
+    import inspect
+    import re
+
+    out = []
+    for paragraph in inspect.cleandoc(text).split("\n\n"):
+        lines = paragraph.splitlines()
+        block = any(line.startswith("\b") or re.match(r"\s|[-*] |\d+[.)] ", line) for line in lines)
+        out.append(paragraph if block else " ".join(line.strip() for line in lines))
+    return "\n\n".join(out)
+
+
+def _reflow_help(*typers: typer.Typer) -> None:
+    """Give every command (and group) of these apps its docstring as reflowed help."""
+    for t in typers:
+        if isinstance(t.info.help, str):
+            t.info.help = _reflow(t.info.help)
+        for info in t.registered_commands:
+            if info.help is None and info.callback is not None and info.callback.__doc__:
+                info.help = _reflow(info.callback.__doc__)
+
+
+_reflow_help(app, list_app)
+
+
 if __name__ == "__main__":
     app()
