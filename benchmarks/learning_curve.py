@@ -16,7 +16,7 @@ For every (task, width, schedule, steps) it trains the object-frame streams of t
 
 Rows are appended to ``--out`` as JSON lines, one per budget, so an interrupted run
 resumes where it stopped. ``--summary`` prints every row of the file, ``--markdown`` the
-README's table (budgets x tasks; a mean over fewer tasks than the rest is starred).
+the table in docs/tuning.md (budgets x tasks; a mean over fewer tasks than the rest is starred).
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("docs/tuning/learning_curve.jsonl"))
     parser.add_argument("--summary", action="store_true", help="print the table of --out and stop")
-    parser.add_argument("--markdown", action="store_true", help="print --out as the README's table and stop")
+    parser.add_argument("--markdown", action="store_true", help="print --out as the table of docs/tuning.md and stop")
     args = parser.parse_args()
     if args.summary or args.markdown:
         (markdown if args.markdown else summary)(args.out)

@@ -61,7 +61,7 @@ def summarise(table, groups: list[list[str]], tasks: list[str]) -> tuple[list[di
 
     The score is the mean over tasks of ManiSkill's two conventions, equally weighted:
     success once alone rewards a point that passes through the goal and cannot hold it
-    (an arm that jitters there; README, "Inference defaults"). Where a cell has no
+    (an arm that jitters there; docs/tuning.md, "Inference defaults"). Where a cell has no
     success at the end (episodes stopped on success), the score is success once."""
     rows = []
     for label in [m for g in groups for m in g]:

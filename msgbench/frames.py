@@ -3,7 +3,7 @@
 
 A stream's frame is a task frame ("cube"), "EE" (the EE pose at the skill's start),
 "world" (the identity: the global-frame baseline) or "acpl:<frame>" (ACPL's oriented
-frame at that object). A frame rule says when held frame poses are read (DESIGN.md,
+frame at that object). A frame rule says when held frame poses are read (docs/design.md,
 "Frames and skills"): ``skill_start`` holds every frame at the skill's first step;
 ``every_chunk`` re-reads object frames at every chunk.
 """

@@ -121,7 +121,7 @@ def test_every_relative_link_resolves():
 
 
 def test_design_has_the_sections_the_code_cites():
-    # docstrings cite the design by section name ("DESIGN.md, <section>"): each must be a heading
+    # docstrings cite the design by section name ("docs/design.md, <section>"): each must be a heading
     cited = {"Numbers and priors", "Interfaces", "Frames and skills", "Batch first", "Composers",
              "Sample matching", "Weightings", "What composition samples", "Flow MCMC", "Speed", "Conventions",
              "Layout", "DESIGN notes"}

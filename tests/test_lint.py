@@ -1,7 +1,7 @@
 """The linter and the import contracts, run with the tests so that ``make test`` (CI) checks them.
 
 Both read their configuration from pyproject.toml: ``[tool.ruff]`` and ``[tool.importlinter]``
-(the allowed imports between msgbench's parts; README, DESIGN notes).
+(the allowed imports between msgbench's parts; docs/design.md, DESIGN notes).
 """
 
 import subprocess

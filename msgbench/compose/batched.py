@@ -1,4 +1,4 @@
-"""Evaluating F stream fields at once: the one place that picks how (DESIGN.md, "Speed").
+"""Evaluating F stream fields at once: the one place that picks how (docs/design.md, "Speed").
 
 Modes:
 

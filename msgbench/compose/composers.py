@@ -1,4 +1,4 @@
-"""Composers of F >= 2 world-frame streams (DESIGN.md, "Composers", "Sample matching").
+"""Composers of F >= 2 world-frame streams (docs/design.md, "Composers", "Sample matching").
 
 All composers work on real flow states, world frame, shape (B, K, T, 8) = [pos(3) m,
 quat wxyz(4), gripper(1)], with K particles batched in every stream evaluation. Streams
@@ -25,7 +25,7 @@ Stream f is evaluated at Z[..., min(f, F'-1), :].
   (s: prior std, stream mean of s^2; c: data scale, default s), and
   ``z <- z Exp(h score + sqrt(2h) eps)``. Under a ``mixture`` prior mu_f is not known
   from v: the score uses the responsibility-weighted component means, an APPROXIMATION
-  (``scores``). Without matching (our extension, DESIGN.md
+  (``scores``). Without matching (our extension, docs/design.md
   defines it only for ensemble and flow) each state gets the composed score at its own
   states and its own noise.
 - ``mcmc_matched_steps``: ``flow`` with steps * (M + 1) Euler steps, the same number of

@@ -1,5 +1,5 @@
 """The weighted per-dimension mean of F flow states: how the ensemble (and flow composition
-without sample matching) turns F world samples into one (DESIGN.md, "Composers")."""
+without sample matching) turns F world samples into one (docs/design.md, "Composers")."""
 
 from __future__ import annotations
 

@@ -146,7 +146,7 @@ class MSGPolicy:
         return Chunk(poses=poses, gripper=grip, progress=prog, diagnostics=diag)
 
     def _diagnostics(self, out: ComposeResult) -> Diagnostics:
-        """One skill's composition in DESIGN.md's layout (``policy.api.Diagnostics``): the lead
+        """One skill's composition in docs/design.md's layout (``policy.api.Diagnostics``): the lead
         particle's weights, at the last executed element and at every element, each
         stream's own world sample, and with K > 1 the particles."""
         idx = min(self.exec_horizon, out.stream_samples.shape[2]) - 1

@@ -1,4 +1,4 @@
-"""Each stream's score from its velocity (DESIGN.md, "Flow MCMC"), written once for both backends.
+"""Each stream's score from its velocity (docs/design.md, "Flow MCMC"), written once for both backends.
 
 For a prior N(mu_f, s^2) and the linear path, ``E[x0 | z] = x0_hat = z - t v_f``, so
 

@@ -3,7 +3,7 @@
 A stream lives in its frame f (world pose F_f, (B, 7)) and in model units: positions
 ``x_model = (x_local - shift) / alpha`` with ONE isotropic alpha (``policy.units``).
 Its field maps a local model-unit state to a local model-unit velocity (plus optional
-progress and logvar heads). Seen from world (DESIGN.md, "Conventions"):
+progress and logvar heads). Seen from world (docs/design.md, "Conventions"):
 
 - state: ``z_local = F_f^-1 z_world``, then positions to model units;
 - velocity: ``v_world = R_f (alpha v_lin)``, body angular and gripper unchanged;

@@ -1,4 +1,4 @@
-"""Weightings of F >= 2 streams (DESIGN.md, "Weightings" and "What composition samples").
+"""Weightings of F >= 2 streams (docs/design.md, "Weightings" and "What composition samples").
 
 Every weighting returns weights of shape ``(..., F, 7)``: one weight per stream and per
 velocity dimension ``[x, y, z, rx, ry, rz, gripper]``. The gripper is weighted with the

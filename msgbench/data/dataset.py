@@ -1,6 +1,6 @@
 """Local-frame views of demos: one stream's training samples in its own frame.
 
-The frame pose of each sample is read the way the rollout reads it (DESIGN.md):
+The frame pose of each sample is read the way the rollout reads it (docs/design.md):
 ``skill_start`` holds every frame at its pose at the skill's first step (the EE
 frame is the EE pose there); ``every_chunk`` re-reads object frames at the sample's
 own step, as the rollout does at every chunk. Frame names and their resolution:

@@ -1,6 +1,6 @@
 """Frame changes of tangent quantities on R^3 x S^3: velocities and diagonal variances.
 
-Convention (DESIGN.md): rotation tangents are body-frame rotation vectors, which a
+Convention (docs/design.md): rotation tangents are body-frame rotation vectors, which a
 frame applied on the left leaves unchanged. So a frame change rotates only the
 linear part: ``v_world = R_f v_local``, ``omega_world = omega_local``; position
 variances map as ``diag(R_f Sigma R_f^T)`` and rotation variances stay.

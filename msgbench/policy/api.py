@@ -1,4 +1,4 @@
-"""The policy interface the rollout loop drives (DESIGN.md, "Interfaces")."""
+"""The policy interface the rollout loop drives (docs/design.md, "Interfaces")."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from typing import Protocol
 
 import torch
 
-HORIZON = 16  # T_p: elements of each predicted chunk (DESIGN.md)
-EXEC_HORIZON = 8  # T_a: elements of each chunk the rollout executes before the next call (DESIGN.md)
+HORIZON = 16  # T_p: elements of each predicted chunk (docs/design.md)
+EXEC_HORIZON = 8  # T_a: elements of each chunk the rollout executes before the next call (docs/design.md)
 
 
 @dataclasses.dataclass

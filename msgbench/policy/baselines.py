@@ -1,4 +1,4 @@
-"""The paper's single-frame baselines, as stream choices per skill (DESIGN.md, "Frames and skills").
+"""The paper's single-frame baselines, as stream choices per skill (docs/design.md, "Frames and skills").
 
 - ``start_frame`` (the paper's "End-Effector Frame"): each skill's source stream alone.
 - ``object_frame``: each skill's (first) target stream alone.

@@ -1,5 +1,5 @@
 """Stream checkpoints: one safetensors file holding weights and, in its metadata, everything
-else DESIGN.md lists: config, normalisation, prior, frame name, skill, format version, and
+else docs/design.md lists: config, normalisation, prior, frame name, skill, format version, and
 the file's own SHA-256 (:mod:`msgbench.checksum`), verified by every read. Reading the
 metadata alone, without the model: :mod:`msgbench.policy.checkpoint_header`."""
 

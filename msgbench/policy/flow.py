@@ -3,7 +3,7 @@
 A flow state is (..., T, 8) = [position(3), quaternion wxyz(4), gripper(1)]; a velocity
 is (..., T, 7) = [linear(3), body angular(3), gripper(1)]. Time runs from t=0 (prior)
 to t=1 (data): ``x_t = (1-t) x0 + t x1``, ``q_t = q0 Exp(t Log(q0^-1 q1))``, with the
-constant target velocity ``(x1 - x0, Log(q0^-1 q1), g1 - g0)`` (DESIGN.md).
+constant target velocity ``(x1 - x0, Log(q0^-1 q1), g1 - g0)`` (docs/design.md).
 """
 
 from __future__ import annotations

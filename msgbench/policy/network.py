@@ -15,7 +15,7 @@ class NetConfig:
     """kind: "unet" or "mlp". down_dims/kernel/groups: UNet; hidden/layers: MLP."""
 
     kind: str = "unet"
-    down_dims: tuple[int, ...] = (64, 128)  # chosen by benchmarks/learning_curve.py (README, "Training budget")
+    down_dims: tuple[int, ...] = (64, 128)  # chosen by benchmarks/learning_curve.py (docs/tuning.md, "Training budget")
     kernel: int = 5
     groups: int = 8
     time_dim: int = 64

@@ -1,4 +1,4 @@
-"""Flow priors p0 over action chunks, chosen at training time (DESIGN.md, "Numbers and priors").
+"""Flow priors p0 over action chunks, chosen at training time (docs/design.md, "Numbers and priors").
 
 All priors sample flow states (B, T, 8) in the stream's MODEL units (local frame,
 normalised positions); their scales are given in WORLD units and converted once.

@@ -2,7 +2,7 @@
 
 A batch of B episodes draws its noise row by row, each row from its own episode's
 generator, so an episode sees the same numbers whether it runs alone or beside others
-(DESIGN.md, "Batch first"). Every policy and composer draws through :func:`randn` and
+(docs/design.md, "Batch first"). Every policy and composer draws through :func:`randn` and
 :func:`randint`, which take either a plain ``torch.Generator`` (one stream for the whole
 tensor, as torch draws it) or :class:`EpisodeGenerators` (one stream per leading row).
 """

@@ -35,7 +35,7 @@ class TrainConfig:
     """steps: optimiser steps; batch: samples per step; ema: EMA decay of the weights;
     schedule: the learning rate after warm-up, "cosine" (to 0 at ``steps``) or "constant"."""
 
-    steps: int = 2000  # chosen by benchmarks/learning_curve.py (README, "Training budget")
+    steps: int = 2000  # chosen by benchmarks/learning_curve.py (docs/tuning.md, "Training budget")
     batch: int = 128
     lr: float = 1e-3
     weight_decay: float = 1e-6

@@ -2,7 +2,7 @@
 
 A stream normalises positions as ``x_model = (x_local - shift) / alpha``. Rotations and
 the gripper are never scaled: per-axis scaling would break rotation equivariance and
-with it sample matching (DESIGN.md, "Numbers and priors"). Every conversion goes
+with it sample matching (docs/design.md, "Numbers and priors"). Every conversion goes
 through :func:`to_world` / :func:`to_model`, so the rule lives in one place:
 
 =========  ====================  =====================

@@ -172,7 +172,7 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
 
 
 # One worker's episodes in flight at once. Envs cost little memory (measured: a state-only
-# CPU env adds about 1 MB, a camera env about 10 MB after a render; README, DESIGN notes);
+# CPU env adds about 1 MB, a camera env about 10 MB after a render; docs/design.md, DESIGN notes);
 # the cap bounds a call's rows (B x K) and the diagnostics a batch holds until it ends.
 MAX_BATCH = 64
 MAX_BATCH_CAMERA = 16
