@@ -213,7 +213,7 @@ def test_the_runner_facing_api(tmp_path):
 def test_the_live_display_shows_the_same_eta(tmp_path):
     from rich.console import Console
 
-    from msgbench.run.runner import _Progress
+    from msgbench.run.progress import LiveProgress
 
     plan, cache = _smoke(tmp_path)
     clock = Clock()
@@ -221,7 +221,7 @@ def test_the_live_display_shows_the_same_eta(tmp_path):
     eta = Eta.for_run(plan, plan.cells, demo_jobs, list(plan.stream_jobs.values()), rates.load_rates(cache), 2,
                       cache, clock=clock)
     totals = dict(demos=len(demo_jobs), streams=len(plan.stream_jobs), cells=len(plan.cells))
-    bar = _Progress(Console(file=io.StringIO()), totals, 0, True, eta)
+    bar = LiveProgress(Console(file=io.StringIO()), totals, 0, True, eta)
     bar.start("demos", demo_jobs[0].key)
     bar.describe({"demos": 1})
     left = eta.remaining()

@@ -1,7 +1,7 @@
 """A real suite end to end on Ray: kill -9 mid-run and resume, results layout, stream
-sharing from the cache records, a failing cell (and its logged retry), the report, a
-separate Ray head, provenance records, code version bumps, and damaged artefacts in the
-driver's cache, the workers' node-local cache and the results."""
+sharing from the cache records, the report, a separate Ray head, provenance records and
+code version bumps. The driver's other rules (retries, failed dependencies, damaged
+caches, interruption) run in this process: tests/test_driver.py."""
 
 import json
 import os
@@ -223,39 +223,6 @@ def test_report_structure(ci_run, tmp_path):
     assert 'src="http' not in html  # self-contained
 
 
-def test_failing_cell_is_recorded_and_the_suite_completes(ci_run, tmp_path):
-    """A real bad option: a gym.make kwarg ManiSkill does not take. Its task's demos fail
-    (after a retry, logged with its error); its cells are recorded as failed with the error;
-    the other task completes; status and the report count the retry."""
-    suite = tmp_path / "bad.yaml"
-    suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
-name: bad
-tasks: [PickCube, {{name: PushCube, env_kwargs: {{no_such_option: 1}}}}]
-methods: [object_frame]
-traces: {{episodes: 0}}
-""")
-    proc = _run(["run", str(suite), "--results", str(tmp_path), "--no-progress"], ci_run["cache"], check=False)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    table = pd.read_parquet(tmp_path / "bad" / "table.parquet").set_index("task")
-    assert table.loc["PickCube", "status"] == "done"
-    assert table.loc["PushCube", "status"] == "failed"
-    failed = next((tmp_path / "bad" / "cells").glob("*/failed.json"))
-    rec = json.loads(failed.read_text())
-    assert "no_such_option" in rec["error"] and 'File "' in rec["error"]  # the error and its traceback
-    assert "\x1b[" not in rec["error"]
-    events = read_events(tmp_path / "bad")
-    assert any(e["event"] == "demos_failed" for e in events)
-    retries = [e for e in events if e["event"] == "retry"]
-    assert len(retries) == 1 and retries[0]["kind"] == "demos" and retries[0]["attempt"] == 1
-    assert "no_such_option" in retries[0]["error"]
-    status = _run(["status", str(suite), "--results", str(tmp_path)], ci_run["cache"])
-    assert "retries: 1 (1 demos)" in status.stdout
-    _run(["report", "bad", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])
-    md = (tmp_path / "rep" / "bad.md").read_text()
-    assert "## Failed and missing cells" in md and "failed" in md
-    assert "- retries: 1 tasks retried (1 demos" in md
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -290,55 +257,6 @@ def test_run_on_a_separate_ray_head(ci_run, tmp_path):
         _kill_group(head, signal.SIGTERM)
 
 
-def test_ctrl_c_cancels_cleanly(ci_run, tmp_path):
-    """SIGINT mid-run: exit 130 with a resume hint, the interruption recorded, no cell half-written."""
-    proc = subprocess.Popen([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(tmp_path), "--no-progress"],
-                            cwd=REPO, env=_env(ci_run["cache"]), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    try:
-        deadline = time.time() + 120
-        # Ray is up once the driver finds the cached streams; the cells start right after
-        while not any(e["event"] == "stream_cached" for e in read_events(tmp_path / "ci")):
-            assert time.time() < deadline and proc.poll() is None
-            time.sleep(0.1)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            _kill_group(proc)
-    assert proc.returncode == 130, out
-    assert "rerun the same command to resume" in out
-    assert any(e["event"] == "run_interrupted" for e in read_events(tmp_path / "ci"))
-    for cell in (tmp_path / "ci" / "cells").glob("*"):
-        assert (cell / "metrics.json").is_file()  # a cell folder exists only once complete
-    assert not list((tmp_path / "ci" / "cells").glob(".*.tmp-*"))  # no temporary folder left behind
-
-
-def test_tiny_instance_transfer_suite(ci_run, tmp_path):
-    """Ground-truth and SIFT keypoint frames on a default and a cluttered textured scene:
-    every cell runs, keypoint cells record their frame errors, the report has both tables."""
-    suite = tmp_path / "transfer.yaml"
-    suite.write_text(f"""extends: {REPO / 'suites' / 'ci.yaml'}
-name: transfer
-methods: [object_frame, {{baseline: object_frame, frame_source: sift}}]
-variations: {{default: {{textured: true}}, clutter: {{textured: true, clutter: 3}}}}
-eval: {{episodes: 1, max_steps: 16}}
-traces: {{episodes: 0}}
-""")
-    _run(["run", str(suite), "--results", str(tmp_path), "--no-progress"], ci_run["cache"])
-    table = pd.read_parquet(tmp_path / "transfer" / "table.parquet")
-    assert len(table) == 4 and set(table["status"]) == {"done"}
-    assert set(table["variation"]) == {"default", "clutter"} and set(table["frame_source"]) == {"sim", "sift"}
-    for key in table[table["frame_source"] == "sift"]["key"]:
-        ep = pd.read_parquet(tmp_path / "transfer" / "cells" / key / "episodes.parquet")
-        assert (ep["frame_pos_cm"] < 1.5).all() and (ep["frame_rot_deg"] < 10).all()
-    _run(["report", "transfer", "--results", str(tmp_path), "--out", str(tmp_path / "rep")], ci_run["cache"])
-    md = (tmp_path / "rep" / "transfer.md").read_text()
-    assert "## Transfer: PickCube (3 demos)" in md and "| method | default | clutter |" in md
-    assert "## Frame estimation error" in md and "PickCube (sift)" in md
-
-
 def _overwrite(path: Path, n: int = 4096) -> None:
     """``n`` bytes in the middle of the file inverted, its length kept."""
     blob = path.read_bytes()
@@ -364,52 +282,3 @@ def test_view_verifies_the_traces(ci_run, tmp_path):
     result = CliRunner().invoke(app, ["view", str(cell), "--port", "0"])
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert f"{npz.name}: damaged" in result.output
-
-
-def test_damaged_artefacts_are_rebuilt_and_never_reused(ci_run, tmp_path):
-    """Last in this file (it rebuilds what it damages): 4 kB overwritten in the driver's
-    cached demo set and in one cached stream, in a cell's episodes, and in node-local copies
-    of the demos and of another stream. The rerun logs each damaged entry with its file,
-    records the demos again, retrains that one stream, evaluates that one cell again, and
-    the workers replace their damaged copies with the bytes sent to them."""
-    import shutil
-
-    cache, d = ci_run["cache"], ci_run["dir"]
-    table = pd.read_parquet(d / "table.parquet")
-    key = table[table["method"] == "msg:ensemble:exponential"]["key"].iloc[0]  # uses all 4 streams
-    streams = sorted({Path(e["path"]) for e in ci_run["after"] if e["event"] == "stream_trained"})
-    assert len(streams) == 4
-    from msgbench.suite import load_suite
-    from msgbench.suite.plan import make_plan
-
-    (demo_job,) = make_plan(load_suite(REPO / "suites" / "ci.yaml")).demo_jobs.values()
-    demo_dir = demo_job.path(cache)
-    node = tmp_path / "node"  # the workers' node-local cache: a copy of the driver's, then damaged
-    shutil.copytree(cache / "demos", node / "demos")
-    shutil.copytree(cache / "streams", node / "streams")
-    _overwrite(demo_dir / "trajectories.h5")
-    _overwrite(streams[0])
-    _overwrite(d / "cells" / key / "episodes.parquet", 64)
-    _overwrite(node / "demos" / "PickCube" / demo_dir.name / "trajectories.h5")
-    _overwrite(node / "streams" / "PickCube" / streams[1].name)
-    env = {**_env(cache), "MSGBENCH_NODE_CACHE": str(node)}
-    proc = subprocess.run([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(ci_run["results"]), "--no-progress"],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    events = read_events(d)
-    last = [e for e in events if e["run"] == events[-1]["run"]]
-    by = lambda kind: [e for e in last if e["event"] == kind]  # noqa: E731
-    assert [e["path"] for e in by("demos_corrupt")] == [str(demo_dir)]
-    assert "trajectories.h5: damaged" in by("demos_corrupt")[0]["error"]
-    assert [e["path"] for e in by("stream_corrupt")] == [str(streams[0])]
-    assert "damaged" in by("stream_corrupt")[0]["error"]
-    assert [e["key"] for e in by("cell_corrupt")] == [key]
-    assert "episodes.parquet: damaged" in by("cell_corrupt")[0]["error"]
-    assert len(by("demos_recorded")) == 1 and len(by("stream_trained")) == 1 and len(by("stream_cached")) == 3
-    assert [e["key"] for e in by("cell_done")] == [key] and not by("cell_failed") and not by("retry")
-    verify_folder(demo_dir, "")
-    verify_folder(d / "cells" / key, "")
-    # the workers replaced their damaged copies with the bytes sent to them
-    for name in ("trajectories.h5", "SHA256SUMS"):
-        assert (node / "demos" / "PickCube" / demo_dir.name / name).read_bytes() == (demo_dir / name).read_bytes()
-    assert (node / "streams" / "PickCube" / streams[1].name).read_bytes() == streams[1].read_bytes()

@@ -49,8 +49,11 @@ def _budget(s: Suite) -> str:
     return f"{t.steps} optimiser steps per stream (batch {t.batch}), the same for every demo count"
 
 
-def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[Path]]]:
-    """(title, markdown body, figures) per section."""
+Section = tuple[str, str, list[Path]]  # title, markdown body, figures
+
+
+def _run_section(s: Suite, r: Results) -> Section:
+    """What ran: cells, tasks, seeds, budget, the success convention, code and commands."""
     st = r.table["status"].value_counts().to_dict()
     n_ep = int(sum(len(e) for e in r.episodes.values()))
     split = "evaluation seeds from 10000" if s.eval.split == "test" else "validation seeds from 5000"
@@ -76,61 +79,104 @@ def _sections(s: Suite, r: Results, figdir: Path) -> list[tuple[str, str, list[P
     if retries:
         intro += (f"\n- retries: {sum(retries.values())} tasks retried ("
                   + ", ".join(f"{n} {k}" for k, n in sorted(retries.items())) + "; errors in events.jsonl)")
-    out = [("Run", intro, [])]
-    for n in r.demo_counts:
-        body = markdown_table(main_table(r, n), "method")
-        warning = provenance_warning(r, n)
-        if warning:
-            body = warning + "\n\n" + body
-        out.append((f"Methods x tasks ({n} demos)", body, [plots.success_bars(r, n, figdir / f"success_{n}.png")]))
-        if r.at_end:
-            out.append((f"Success at the end ({n} demos)",
-                        "ManiSkill's other convention: `info[\"success\"]` at the episode's last step, the episode "
-                        "run to its step budget whatever happened before. The table above counts success at any "
-                        "step (success once), the headline.\n\n"
-                        + markdown_table(main_table(r, n, metric="success_at_end"), "method"), []))
-        deltas = baseline_delta_table(r, n)
-        if deltas is not None:
-            out.append((f"MSG against the baselines ({n} demos)",
-                        "Each MSG variant's success (once) minus each single-frame baseline's, with a bootstrap "
-                        "95% interval of the difference: paired on the evaluation scenes the two share "
-                        "(each scene's outcome difference resampled within its training seed), unpaired "
-                        "where the cells do not pair. An interval above 0 says MSG is above that baseline "
-                        "there.\n\n"
-                        + markdown_table(deltas, "MSG vs baseline"), []))
-        cw = composer_weighting_table(r, n)
-        if cw is not None:
-            out.append((f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), []))
-        ab = ablation_table(r, n)
-        if ab is not None:
-            out.append((f"Ablation deltas ({n} demos)",
-                        "Success minus the base method's (same composer and weighting, default options), "
-                        "with a bootstrap 95% interval of the difference.\n\n" + markdown_table(ab, "ablation"), []))
-    if len(r.variations) > 1:
-        for n in r.demo_counts:
-            for task in r.tasks:
-                out.append((f"Transfer: {task} ({n} demos)",
-                            "Success per evaluation scene (the demos and the keypoint references are taken "
-                            f"in the '{r.variations[0]}' scene).\n\n"
-                            + markdown_table(transfer_table(r, task, n), "method"), []))
+    return "Run", intro, []
+
+
+def _methods_sections(r: Results, n: int, figdir: Path) -> list[Section]:
+    """Tab. I at ``n`` demos: methods x tasks, with its plot."""
+    body = markdown_table(main_table(r, n), "method")
+    warning = provenance_warning(r, n)
+    if warning:
+        body = warning + "\n\n" + body
+    return [(f"Methods x tasks ({n} demos)", body, [plots.success_bars(r, n, figdir / f"success_{n}.png")])]
+
+
+def _at_end_sections(r: Results, n: int) -> list[Section]:
+    if not r.at_end:
+        return []
+    return [(f"Success at the end ({n} demos)",
+             "ManiSkill's other convention: `info[\"success\"]` at the episode's last step, the episode "
+             "run to its step budget whatever happened before. The table above counts success at any "
+             "step (success once), the headline.\n\n"
+             + markdown_table(main_table(r, n, metric="success_at_end"), "method"), [])]
+
+
+def _baseline_delta_sections(r: Results, n: int) -> list[Section]:
+    deltas = baseline_delta_table(r, n)
+    if deltas is None:
+        return []
+    return [(f"MSG against the baselines ({n} demos)",
+             "Each MSG variant's success (once) minus each single-frame baseline's, with a bootstrap "
+             "95% interval of the difference: paired on the evaluation scenes the two share "
+             "(each scene's outcome difference resampled within its training seed), unpaired "
+             "where the cells do not pair. An interval above 0 says MSG is above that baseline "
+             "there.\n\n" + markdown_table(deltas, "MSG vs baseline"), [])]
+
+
+def _composer_weighting_sections(r: Results, n: int) -> list[Section]:
+    cw = composer_weighting_table(r, n)
+    if cw is None:
+        return []
+    return [(f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), [])]
+
+
+def _ablation_sections(r: Results, n: int) -> list[Section]:
+    ab = ablation_table(r, n)
+    if ab is None:
+        return []
+    return [(f"Ablation deltas ({n} demos)",
+             "Success minus the base method's (same composer and weighting, default options), "
+             "with a bootstrap 95% interval of the difference.\n\n" + markdown_table(ab, "ablation"), [])]
+
+
+def _transfer_sections(r: Results) -> list[Section]:
+    if len(r.variations) < 2:
+        return []
+    return [(f"Transfer: {task} ({n} demos)",
+             "Success per evaluation scene (the demos and the keypoint references are taken "
+             f"in the '{r.variations[0]}' scene).\n\n" + markdown_table(transfer_table(r, task, n), "method"), [])
+            for n in r.demo_counts for task in r.tasks]
+
+
+def _frame_error_sections(s: Suite, r: Results) -> list[Section]:
     fe = frame_error_table(r)
-    if fe is not None:
-        out.append(("Frame estimation error", "Keypoint frames against the simulator's ground truth at every "
-                    f"read, rotation up to the symmetry {s.perception.symmetry}.\n\n"
-                    + markdown_table(fe, "task (backbone)"), []))
-    if len(r.demo_counts) > 1:
-        fig = plots.scaling(scaling_data(r), figdir / "scaling.png", _budget(s))
-        out.append(("Data scaling", f"Success vs number of demos; training budget: {_budget(s)}.", [fig]))
+    if fe is None:
+        return []
+    return [("Frame estimation error", "Keypoint frames against the simulator's ground truth at every "
+             f"read, rotation up to the symmetry {s.perception.symmetry}.\n\n"
+             + markdown_table(fe, "task (backbone)"), [])]
+
+
+def _scaling_sections(s: Suite, r: Results, figdir: Path) -> list[Section]:
+    if len(r.demo_counts) < 2:
+        return []
+    fig = plots.scaling(scaling_data(r), figdir / "scaling.png", _budget(s))
+    return [("Data scaling", f"Success vs number of demos; training budget: {_budget(s)}.", [fig])]
+
+
+def _weight_sections(r: Results, figdir: Path) -> list[Section]:
     weights = plots.weight_schedules(r, figdir)
-    if weights:
-        out.append(("Stream weights vs progress",
-                    "The paper's Fig. 6 panels per task: (a) progress schedules, (b) variance weights from the "
-                    "demos (the logvar training targets), (c) weights the logvar models infer, (d) particle-"
-                    "variance weights, from the recorded traces.", weights))
+    if not weights:
+        return []
+    return [("Stream weights vs progress",
+             "The paper's Fig. 6 panels per task: (a) progress schedules, (b) variance weights from the "
+             "demos (the logvar training targets), (c) weights the logvar models infer, (d) particle-"
+             "variance weights, from the recorded traces.", weights)]
+
+
+def _problem_sections(r: Results) -> list[Section]:
     bad = problem_cells(r)
-    if len(bad):
-        out.append(("Failed and missing cells", markdown_table(bad.set_index("task"), "task"), []))
-    return out
+    return [("Failed and missing cells", markdown_table(bad.set_index("task"), "task"), [])] if len(bad) else []
+
+
+def _sections(s: Suite, r: Results, figdir: Path) -> list[Section]:
+    """The report's sections, in order; a section with nothing to show is left out."""
+    out = [_run_section(s, r)]
+    for n in r.demo_counts:
+        out += (_methods_sections(r, n, figdir) + _at_end_sections(r, n) + _baseline_delta_sections(r, n)
+                + _composer_weighting_sections(r, n) + _ablation_sections(r, n))
+    return (out + _transfer_sections(r) + _frame_error_sections(s, r) + _scaling_sections(s, r, figdir)
+            + _weight_sections(r, figdir) + _problem_sections(r))
 
 
 def write_report(suite: Suite, suite_dir: Path, out_dir: Path) -> tuple[Path, Path]:

@@ -118,3 +118,42 @@ class PlainProgress:
     def emit(self, event: str) -> None:
         self.write(self.line(event))
         self.last = self.clock()
+
+
+class LiveProgress:
+    """A rich progress display of demos, streams and cells (done / running / failed, ETA)."""
+
+    def __init__(self, console, totals: dict[str, int], done_cells: int, enabled: bool, eta: Eta):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
+
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
+                            console=console, disable=not enabled, transient=False)
+        self.ids = {k: self.bar.add_task(k, total=v, eta="-:--:--") for k, v in totals.items()}
+        self.bar.update(self.ids["cells"], completed=done_cells)
+        self.failed = {k: 0 for k in totals}
+        self.eta = eta
+
+    def start(self, kind: str, ident) -> None:
+        self.eta.start(kind, ident)
+
+    def advance(self, kind: str, ident=None) -> None:
+        self.eta.finish(kind, ident)
+        self.bar.advance(self.ids[kind])
+
+    def fail(self, kind: str, ident=None) -> None:
+        self.eta.finish(kind, ident, failed=True)
+        self.failed[kind] += 1
+        self.bar.advance(self.ids[kind])
+
+    def describe(self, running: dict[str, int]) -> None:
+        left = self.eta.remaining()  # each row: until its kind and those before it are done
+        for kind, tid in self.ids.items():
+            extra = [f"{running.get(kind, 0)} running"] + ([f"{self.failed[kind]} failed"] if self.failed[kind] else [])
+            self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})", eta=left.text(format_clock, kind))

@@ -225,59 +225,85 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
     Returns:
         One Episode per seed, in order.
     """
-    config = config or RolloutConfig()
-    source = frame_source or SimFrameSource()
-    envs = as_batch(envs)
-    seeds = [int(s) for s in seeds]
-    B = len(seeds)
-    if envs.num_envs != B:
-        raise ValueError(f"run_episodes: {B} seeds for a batch of {envs.num_envs} envs")
-    max_steps = config.max_steps or spec.max_episode_steps
-    t0 = time.perf_counter()
-    envs.reset(seeds)
-    policy.reset(seeds)
-    source.reset(envs, spec)
-    names = _frame_names(spec)
-    everyone = list(range(B))
-    root = envs.read(root_pose).to(DTYPE)
-    ee = envs.read(tcp_pose).to(DTYPE)
-    held = {EE_FRAME: ee.clone(), **{n: p.clone() for n, p in source.read(envs, names, everyone).items()}}
-    recorded = set(everyone if record is None else record)
-    single = isinstance(envs, CpuEnvs)
-    recs = [_Record(config, names, b in recorded, envs.locate(b)[0] if single else None) for b in everyone]
-    for b, objects in _objects(spec, envs, names, recs, everyone).items():
-        recs[b].pose(ee[b].clone(), objects)
-    skill = torch.zeros(B, dtype=torch.long)
-    clock = torch.zeros(B, dtype=torch.long)
-    grip = torch.full((B,), GRIPPER_OPEN, dtype=DTYPE)
-    success = torch.zeros(B, dtype=torch.bool)
-    at_end = torch.zeros(B, dtype=torch.bool)  # info["success"] at each env's latest step
-    first = torch.zeros(B, dtype=torch.long)  # steps taken at the first success (0: none yet)
-    active = torch.ones(B, dtype=torch.bool)
-    wall = torch.zeros(B, dtype=torch.float64)
-    last = spec.n_skills - 1
-    clocks = timing if timing is not None else LoopTiming()
-    t = 0  # envs run in lockstep: every running env has taken t steps
-    while t < max_steps and bool(active.any()):
-        rows = torch.nonzero(active).flatten()
-        if config.frame_rule == "every_chunk":
-            for name, pose in source.read(envs, names, rows.tolist()).items():
+    batch = _Batch(spec, envs, policy, seeds, config or RolloutConfig(), frame_source or SimFrameSource(), record,
+                   timing if timing is not None else LoopTiming())
+    while batch.t < batch.max_steps and bool(batch.active.any()):
+        rows = torch.nonzero(batch.active).flatten()
+        chunk = batch.predict(rows)
+        n_exec = batch.execute(chunk, rows)
+        batch.switch_skills(chunk, rows, n_exec)
+    return batch.episodes()
+
+
+class _Batch:
+    """The state of a batch of episodes in lockstep, and the loop's three steps: predict a
+    chunk for the running envs, execute its first elements, switch skills."""
+
+    def __init__(self, spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], config: RolloutConfig,
+                 source: FrameSource, record: Sequence[int] | None, clocks: LoopTiming):
+        self.spec, self.policy, self.config, self.source, self.clocks = spec, policy, config, source, clocks
+        self.envs = envs = as_batch(envs)
+        self.seeds = seeds = [int(s) for s in seeds]
+        B = len(seeds)
+        if envs.num_envs != B:
+            raise ValueError(f"run_episodes: {B} seeds for a batch of {envs.num_envs} envs")
+        self.max_steps = config.max_steps or spec.max_episode_steps
+        self.t0 = time.perf_counter()
+        envs.reset(seeds)
+        policy.reset(seeds)
+        source.reset(envs, spec)
+        self.names = names = _frame_names(spec)
+        everyone = list(range(B))
+        self.root = envs.read(root_pose).to(DTYPE)
+        self.ee = ee = envs.read(tcp_pose).to(DTYPE)
+        self.held = {EE_FRAME: ee.clone(), **{n: p.clone() for n, p in source.read(envs, names, everyone).items()}}
+        recorded = set(everyone if record is None else record)
+        single = isinstance(envs, CpuEnvs)
+        self.recs = [_Record(config, names, b in recorded, envs.locate(b)[0] if single else None) for b in everyone]
+        for b, objects in _objects(spec, envs, names, self.recs, everyone).items():
+            self.recs[b].pose(ee[b].clone(), objects)
+        self.skill = torch.zeros(B, dtype=torch.long)
+        self.clock = torch.zeros(B, dtype=torch.long)
+        self.grip = torch.full((B,), GRIPPER_OPEN, dtype=DTYPE)
+        self.success = torch.zeros(B, dtype=torch.bool)
+        self.at_end = torch.zeros(B, dtype=torch.bool)  # info["success"] at each env's latest step
+        self.first = torch.zeros(B, dtype=torch.long)  # steps taken at the first success (0: none yet)
+        self.active = torch.ones(B, dtype=torch.bool)
+        self.wall = torch.zeros(B, dtype=torch.float64)
+        self.last = spec.n_skills - 1
+        self.t = 0  # envs run in lockstep: every running env has taken t steps
+
+    def predict(self, rows: torch.Tensor) -> Chunk:
+        """One policy call for the running envs ``rows`` (their held frames re-read first
+        under ``every_chunk``), recorded in their episodes."""
+        held, clocks = self.held, self.clocks
+        if self.config.frame_rule == "every_chunk":
+            for name, pose in self.source.read(self.envs, self.names, rows.tolist()).items():
                 held[name][rows] = pose
         tp = time.perf_counter()
-        chunk = policy.predict(ee[rows], {n: p[rows] for n, p in held.items()}, grip[rows],
-                               skill=skill[rows].clone(), episodes=rows)
+        chunk = self.policy.predict(self.ee[rows], {n: p[rows] for n, p in held.items()}, self.grip[rows],
+                                    skill=self.skill[rows].clone(), episodes=rows)
         clocks.policy += time.perf_counter() - tp
         clocks.calls += 1
         clocks.rows += len(rows)
         for j, b in enumerate(rows.tolist()):
-            recs[b].calls.append(t)
-            recs[b].diags.append(_row(chunk.diagnostics, j))
-            if recs[b].chunks is not None:
-                recs[b].chunks.append(Chunk(poses=chunk.poses[j:j + 1], gripper=chunk.gripper[j:j + 1],
-                                            progress=chunk.progress[j:j + 1]))
-        n_exec = min(config.exec_horizon, chunk.poses.shape[1], max_steps - t)
+            rec = self.recs[b]
+            rec.calls.append(self.t)
+            rec.diags.append(_row(chunk.diagnostics, j))
+            if rec.chunks is not None:
+                rec.chunks.append(Chunk(poses=chunk.poses[j:j + 1], gripper=chunk.gripper[j:j + 1],
+                                        progress=chunk.progress[j:j + 1]))
+        return chunk
+
+    def execute(self, chunk: Chunk, rows: torch.Tensor) -> int:
+        """Step the envs through the chunk's first elements (at most ``exec_horizon``); an
+        env that succeeds (with ``stop_on_success``) or runs out of time stops there and
+        its record is frozen. Returns the number of elements executed."""
+        config, envs, clocks, active = self.config, self.envs, self.clocks, self.active
+        B = len(self.seeds)
+        n_exec = min(config.exec_horizon, chunk.poses.shape[1], self.max_steps - self.t)
         # one batched conversion per chunk, not per step
-        act = g.pose_to_ee_action(chunk.poses[:, :n_exec].to(DTYPE), root[rows][:, None],
+        act = g.pose_to_ee_action(chunk.poses[:, :n_exec].to(DTYPE), self.root[rows][:, None],
                                   gripper=chunk.gripper[:, :n_exec].to(DTYPE)).to(torch.float32)
         actions = act.new_zeros(B, *act.shape[1:])
         actions[rows] = act
@@ -285,51 +311,61 @@ def run_episodes(spec: TaskSpec, envs, policy: Policy, seeds: Sequence[int], con
         commanded[rows] = chunk.gripper[:, :n_exec].to(DTYPE)
         for i in range(n_exec):
             stepping = torch.nonzero(active).flatten()
-            grip[stepping] = commanded[stepping, i]
+            self.grip[stepping] = commanded[stepping, i]
             te = time.perf_counter()
             succ, truncated = envs.step(actions[:, i], active)
             clocks.env += time.perf_counter() - te
             clocks.env_steps += len(stepping)
-            t += 1
-            clock[stepping] += 1
-            ee[stepping] = envs.read(tcp_pose, stepping.tolist()).to(DTYPE)
-            for b, objects in _objects(spec, envs, names, recs, stepping.tolist()).items():
-                recs[b].grips.append(grip[b].clone())
-                recs[b].skills.append(skill[b].clone())
-                recs[b].pose(ee[b].clone(), objects)
+            self.t += 1
+            self.clock[stepping] += 1
+            self.ee[stepping] = envs.read(tcp_pose, stepping.tolist()).to(DTYPE)
+            for b, objects in _objects(self.spec, envs, self.names, self.recs, stepping.tolist()).items():
+                rec = self.recs[b]
+                rec.grips.append(self.grip[b].clone())
+                rec.skills.append(self.skill[b].clone())
+                rec.pose(self.ee[b].clone(), objects)
             succ = succ & active  # an ended env is not stepped; its record stays frozen
-            first[succ & ~success] = t  # lockstep: every stepping env has taken t steps
-            at_end[active] = succ[active]
-            success |= succ
-            ended = truncated | (success if config.stop_on_success else torch.zeros_like(success))
+            self.first[succ & ~self.success] = self.t  # lockstep: every stepping env has taken t steps
+            self.at_end[active] = succ[active]
+            self.success |= succ
+            ended = truncated | (self.success if config.stop_on_success else torch.zeros_like(self.success))
             ended &= active
-            wall[ended] = time.perf_counter() - t0
+            self.wall[ended] = time.perf_counter() - self.t0
             active &= ~ended
             if not bool(active.any()):
                 break
-        # skill switching on the composed progress at the last executed element
-        live = active[rows]
+        return n_exec
+
+    def switch_skills(self, chunk: Chunk, rows: torch.Tensor, n_exec: int) -> None:
+        """A running env's skill ends when the composed progress at its last executed
+        element passes ``switch_threshold``, or when its timeout fires; the next skill
+        holds the EE and object frames read now."""
+        config, skill, clock = self.config, self.skill, self.clock
+        live = self.active[rows]
         p = chunk.progress[:, n_exec - 1]
         done = (p >= config.switch_threshold) & live
         k = skill[rows]
         if config.skill_timeouts is not None:
             budget = torch.as_tensor([config.skill_timeouts[int(x)] for x in k])
-            fired = (clock[rows] >= budget) & ~done & (k < last) & live  # the last skill ends with the episode
+            fired = (clock[rows] >= budget) & ~done & (k < self.last) & live  # the last skill ends with the episode
             for b in rows[fired].tolist():
-                recs[b].timeouts.append(int(skill[b]))
+                self.recs[b].timeouts.append(int(skill[b]))
             done |= fired
-        advance = rows[done & (k < last)]
+        advance = rows[done & (k < self.last)]
         if len(advance):
             skill[advance] += 1
             clock[advance] = 0
-            held[EE_FRAME][advance] = ee[advance]
-            for name, pose in source.read(envs, names, advance.tolist()).items():
-                held[name][advance] = pose
-    wall[active] = time.perf_counter() - t0
-    measured_end = not config.stop_on_success
-    return [recs[b].episode(seeds[b], bool(success[b]), float(wall[b]),
-                            bool(at_end[b]) if measured_end else None, int(first[b]) or None)
-            for b in everyone]
+            self.held[EE_FRAME][advance] = self.ee[advance]
+            for name, pose in self.source.read(self.envs, self.names, advance.tolist()).items():
+                self.held[name][advance] = pose
+
+    def episodes(self) -> list[Episode]:
+        """One Episode per seed, in order (the envs still running end at the step budget)."""
+        self.wall[self.active] = time.perf_counter() - self.t0
+        measured_end = not self.config.stop_on_success
+        return [self.recs[b].episode(s, bool(self.success[b]), float(self.wall[b]),
+                                     bool(self.at_end[b]) if measured_end else None, int(self.first[b]) or None)
+                for b, s in enumerate(self.seeds)]
 
 
 def _objects(spec: TaskSpec, envs, names: list[str], recs: list[_Record], rows: list[int]) -> dict:
