@@ -258,10 +258,10 @@ def validate(
     """
     import json
 
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))  # before torch is imported
     from msgbench.run.rates import describe
     from msgbench.run.status import work_left
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
     work = work_left(s, results / s.name, workers=workers)
     if json_out:
         out = {k: work[k] for k in ("cells", "streams_to_train", "episodes")}

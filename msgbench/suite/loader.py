@@ -13,12 +13,13 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 from pydantic import ValidationError
 
-from msgbench.suite.schema import RENAMED, FieldError, Method, Strict, Suite
+if TYPE_CHECKING:
+    from msgbench.suite.schema import Method, Suite
 
 Loc = tuple[Any, ...]
 GRID_KEY = "grid"
@@ -28,6 +29,14 @@ MAX_BYTES = 1 << 20  # a suite is a page of YAML; anything larger is not one
 MAX_NODES = 50_000
 MAX_DEPTH = 32
 MAX_METHODS = 1000  # after grids are expanded; the largest shipped suite has a few dozen
+
+
+def _schema():
+    """The suite schema, imported once the YAML is read and bounded: it imports torch
+    (seconds), and a malformed file is refused without that cost."""
+    from msgbench.suite import schema
+
+    return schema
 
 
 class SuiteError(ValueError):
@@ -225,11 +234,11 @@ def _grid_problems(i: int, entry: dict[str, Any]) -> list[tuple[Loc, str]]:
                        f" (got {_short(repr(grid))})")]
     if not grid:
         return [(here, "an empty mapping; a grid names at least one option, each with a list of values")]
-    allowed = [f for f in Method.model_fields if f != GRID_KEY]
+    allowed = [f for f in _schema().Method.model_fields if f != GRID_KEY]
     problems = []
     for k, v in grid.items():
         at = (*here, k)
-        if k not in allowed and k not in RENAMED:  # a renamed option gets its own message from Method
+        if k not in allowed and k not in _schema().RENAMED:  # a renamed option gets its own message from Method
             problems.append((at, unknown_option(k, allowed)))
         elif k in entry:
             problems.append((at, f"given both in the grid and beside it ({k}: {_short(entry[k])}); give it in one "
@@ -282,18 +291,18 @@ def _expand_methods(raw: Any) -> tuple[Any, dict[int, Loc], list[tuple[Loc, str]
 
 def _model_at(loc: Loc) -> Any:
     """The pydantic model that holds the field at ``loc`` (a validation error's location), or None."""
-    t: Any = Suite
+    t: Any = _schema().Suite
     for part in loc[:-1]:
         while typing.get_origin(t) in (typing.Union, types.UnionType):
             args = [a for a in typing.get_args(t) if a is not type(None)]
             t = args[0] if len(args) == 1 else None
         if isinstance(part, int) and typing.get_origin(t) in (list, tuple):
             t = typing.get_args(t)[0]
-        elif isinstance(t, type) and issubclass(t, Strict) and part in t.model_fields:
+        elif isinstance(t, type) and issubclass(t, _schema().Strict) and part in t.model_fields:
             t = t.model_fields[part].annotation
         else:
             return None
-    return t if isinstance(t, type) and issubclass(t, Strict) else None
+    return t if isinstance(t, type) and issubclass(t, _schema().Strict) else None
 
 
 def _located(path: Path, lines: dict[Loc, int], loc: Loc, msg: str) -> str:
@@ -308,7 +317,7 @@ def _format(e: ValidationError, path: Path, lines: dict[Loc, int], origin: dict[
     for err in e.errors():
         loc = tuple(err["loc"])
         cause = (err.get("ctx") or {}).get("error")
-        if isinstance(cause, FieldError):  # a check that names a field below the validated one
+        if isinstance(cause, _schema().FieldError):  # a check that names a field below the validated one
             loc = (*loc, *cause.loc)
         if loc[:1] == ("methods",) and len(loc) > 1 and isinstance(loc[1], int):
             src = origin.get(loc[1], (loc[1],))
@@ -341,7 +350,7 @@ def load_suite(path: str | Path, overrides: dict[str, Any] | None = None) -> Sui
         if problems:
             raise SuiteError("\n".join(_located(path, lines, loc, msg) for loc, msg in problems))
     try:
-        return Suite.model_validate(data)
+        return _schema().Suite.model_validate(data)
     except ValidationError as e:
         raise SuiteError(_format(e, path, lines, origin)) from None
 
@@ -350,6 +359,6 @@ def parse_method(text: str) -> Method:
     """A method from its command-line shorthand (``object_frame``, ``msg:flow:exponential``)."""
     flat, _, _ = _expand_methods([text])
     try:
-        return Method.model_validate(flat[0])
+        return _schema().Method.model_validate(flat[0])
     except ValidationError as e:
         raise SuiteError(f"method {text!r}: " + "; ".join(x["msg"] for x in e.errors())) from None

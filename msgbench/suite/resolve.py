@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
 from msgbench.suite.loader import SuiteError, load_suite
-from msgbench.suite.schema import RENAMED, Suite
+
+if TYPE_CHECKING:
+    from msgbench.suite.schema import Suite
 
 SUITES_DIR = Path("suites")
 
@@ -41,13 +43,16 @@ def find_suite(arg: str, results: Path = Path("results"), overrides: dict[str, A
 def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
     """The suite a run wrote to ``suite.json`` (its ``provenance`` record set aside). The
     machine checks (``physx_cuda`` needs CUDA) are skipped: the run may have been elsewhere."""
+    from msgbench.suite.schema import EVAL_RENAMED, RENAMED, Suite
+
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
         data.pop("provenance", None)
-        for method in data.get("methods", []):  # a run before a rename wrote the old names
-            for old, new in RENAMED.items():
-                if isinstance(method, dict) and old in method:
-                    method[new] = method.pop(old)
+        # a run before a rename wrote the old names
+        for section, renamed in [*((m, RENAMED) for m in data.get("methods", [])), (data.get("eval"), EVAL_RENAMED)]:
+            for old, new in renamed.items():
+                if isinstance(section, dict) and old in section:
+                    section[new] = section.pop(old)
         data.update(overrides or {})
         return Suite.model_validate(data, context={"check_machine": False})
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValidationError) as e:
