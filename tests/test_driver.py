@@ -279,3 +279,32 @@ def test_the_cli_reports_an_interruption_with_a_resume_hint(tmp_path, monkeypatc
                                       "--no-progress"])
     assert result.exit_code == 130, result.output
     assert "rerun the same command to resume" in result.output
+
+
+def test_a_worker_reuses_its_envs_across_cells_and_results_do_not_change(copy_of):
+    """Cell 1 after cell 0 in one worker (their envs kept and rebuilt at reset) gives the
+    rows cell 1 gets in a fresh worker."""
+    from msgbench.checksum import read_folder
+    from msgbench.run.stages import EnvPool, run_cell_job
+
+    root, plan = copy_of
+    cache = root / "cache"
+    demo_files = read_folder(plan.cells[0].demos.path(cache))
+
+    def blobs(cell):
+        return [[job.path(None, cache).read_bytes() for job in skill] for skill in cell.streams]
+
+    def rows(out):
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in out["episodes"]]
+
+    kept, fresh = EnvPool(), EnvPool()
+    try:
+        run_cell_job(plan.cells[0], demo_files, blobs(plan.cells[0]), pool=kept)
+        (envs,) = kept.kept.values()
+        after = run_cell_job(plan.cells[1], demo_files, blobs(plan.cells[1]), pool=kept)
+        assert list(kept.kept.values()) == [envs]  # the same envs served both cells
+        alone = run_cell_job(plan.cells[1], demo_files, blobs(plan.cells[1]), pool=fresh)
+    finally:
+        kept.close()
+        fresh.close()
+    assert rows(after) == rows(alone) and len(rows(alone)) == 2

@@ -264,10 +264,11 @@ class _Driver:
         self.plan, self.suite_dir, self.cache, self.threads = plan, suite_dir, cache, threads
         self.log, self.progress, self.executor, self.provenance = log, progress, executor, provenance
         self.retries = plan.suite.run.max_retries
-        # simulator stages get a fresh worker process each, so no simulator state leaks
+        # demo recording gets a fresh worker process each, so no simulator state leaks;
+        # an evaluation worker lives on and keeps its envs for its next cell (stages.EnvPool)
         self.record = executor.remote(_measured(stage_fns.record), fresh=True)
         self.train = executor.remote(_measured(stage_fns.train))
-        self.evaluate = executor.remote(_measured(functools.partial(_evaluate_flat, stage_fns.evaluate)), fresh=True)
+        self.evaluate = executor.remote(_measured(functools.partial(_evaluate_flat, stage_fns.evaluate)))
         self.demos, self.streams, self.cells = _Demos(self), _Streams(self), _Cells(self)
         self.checksum_seconds = 0.0  # the workers' time in msgbench.checksum, summed
         self.demo_ref: dict[str, Any] = {}

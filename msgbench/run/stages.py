@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from msgbench.cache import content_key
 from msgbench.checksum import read_folder
 from msgbench.compose.policy import MSGPolicy
 from msgbench.data.dataset import stream_samples
@@ -111,9 +112,41 @@ def _trace(episode, spec, cell: Cell, index: int) -> Files:
         return read_folder(Path(root))
 
 
+class EnvPool:
+    """A worker's envs, kept across the cells it evaluates: a cell whose task, scene and
+    batch size match a kept batch reuses it instead of making its envs again. Results do
+    not depend on it: an env that has run an episode is rebuilt at its next reset
+    (``tasks.batch.CpuEnvs.reset``), as between the batches of one cell. At most ``keep``
+    batches are kept (a cell's traced batch with a render backend and its other batches)."""
+
+    def __init__(self, keep: int = 2):
+        self.keep = keep
+        self.kept: dict[str, Any] = {}  # key -> envs, oldest first
+
+    def get(self, spec, n: int, render: bool, variation: dict[str, Any] | None, kwargs: dict[str, Any]):
+        key = content_key(dict(task=spec.name, env_id=spec.env_id, env_kwargs=dict(spec.env_kwargs), n=n,
+                               render=render, variation=variation or {}, kwargs=kwargs))
+        envs = self.kept.pop(key, None)
+        if envs is None:
+            envs = make_envs(spec, n, render=render, variation=variation or None, **kwargs)
+        self.kept[key] = envs  # now the newest
+        while len(self.kept) > self.keep:
+            self.kept.pop(next(iter(self.kept))).close()
+        return envs
+
+    def close(self) -> None:
+        for envs in self.kept.values():
+            envs.close()
+        self.kept = {}
+
+
+WORKER_ENVS = EnvPool()  # one per worker process (Ray keeps a worker's module state between its tasks)
+
+
 def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
-                  threads: int = 1) -> dict[str, Any]:
-    """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files."""
+                 threads: int = 1, pool: EnvPool = WORKER_ENVS) -> dict[str, Any]:
+    """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files.
+    The envs come from ``pool`` and stay there for the worker's next cell."""
     _threads(threads)
     t0 = time.perf_counter()
     spec = task_spec(cell.task)
@@ -135,18 +168,14 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
     cfg = cell.eval.rollout_config(skill_timeouts([d.skill for d in demos.demos], spec.n_skills),
                                    record_objects=True, record_chunks=True, record_scene=True,
                                    record_camera=camera)  # for the traced episodes only (``record=``)
-    rows, traces, envs, rendered, timing = [], {}, None, False, LoopTiming()
+    rows, traces, timing = [], {}, LoopTiming()
     try:
         for start, stop, render in _batches(len(seeds), size, cell.trace_episodes if camera else 0):
             batch = seeds[start:stop]
-            if envs is None or envs.num_envs != len(batch) or render != rendered:  # else reused
-                if envs is not None:
-                    envs.close()
-                kwargs = dict(env_kwargs)
-                if render:  # a render backend for the traced episodes' camera images
-                    kwargs.update(camera_env_kwargs())
-                envs = make_envs(spec, len(batch), render=render, variation=variation or None, **kwargs)
-                rendered = render
+            kwargs = dict(env_kwargs)
+            if render:  # a render backend for the traced episodes' camera images
+                kwargs.update(camera_env_kwargs())
+            envs = pool.get(spec, len(batch), render, variation, kwargs)
             traced = [i for i in range(len(batch)) if start + i < cell.trace_episodes]
             episodes = run_episodes(spec, envs, policy, batch, cfg, frame_source=source, record=traced,
                                     timing=timing)
@@ -164,9 +193,9 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
                         out = None
                     if out is not None:
                         traces.update(out)
-    finally:
-        if envs is not None:
-            envs.close()
+    except BaseException:  # envs left mid-episode by an error are not kept
+        pool.close()
+        raise
     return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0, batch=size,
                 timing=dataclasses.asdict(timing))
 
