@@ -1,6 +1,6 @@
 """A real suite end to end on Ray: kill -9 mid-run and resume, results layout, stream
-sharing from the cache records, the report, a separate Ray head, provenance records and
-code version bumps. The driver's other rules (retries, failed dependencies, damaged
+sharing from the cache records, the report, provenance records, code version bumps, and
+a two-node Ray cluster. The driver's other rules (retries, failed dependencies, damaged
 caches, interruption) run in this process: tests/test_driver.py."""
 
 import json
@@ -229,32 +229,64 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_run_on_a_separate_ray_head(ci_run, tmp_path):
-    """`ray start --head` on 127.0.0.1, a tiny suite with --address, then the head is stopped."""
-    port = _free_port()
+def _ray_node(args: list[str], env: dict) -> subprocess.Popen:
+    """``ray start --block`` with ``args``: a Ray node in a session of its own, ended by
+    ending that session (``_kill_group``)."""
     ray_bin = Path(sys.executable).parent / "ray"
-    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}",
-                             "--node-ip-address=127.0.0.1", "--num-cpus=1", "--include-dashboard=false",
-                             "--disable-usage-stats"], cwd=REPO, env=_env(ci_run["cache"]),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen([str(ray_bin), "start", "--block", "--node-ip-address=127.0.0.1", "--num-cpus=1",
+                             "--disable-usage-stats", *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci_run, tmp_path):
+    """A head and a second node (`ray start --head`, `ray start --address`), each with a
+    node-local cache of its own, and the ci suite run on them with --address from a cache
+    holding only its demos: each stream is trained once, the artefacts reach the second
+    node's cache verified, and every cell's episodes equal the local run's."""
+    import shutil
+
+    port = _free_port()
+    cache = tmp_path / "cache"
+    shutil.copytree(ci_run["cache"] / "demos", cache / "demos")
+    nodes = [tmp_path / "node-head", tmp_path / "node-2"]
+    env = lambda node: {**_env(cache), "MSGBENCH_NODE_CACHE": str(node)}  # noqa: E731
+    head = _ray_node(["--head", f"--port={port}", "--include-dashboard=false"], env(nodes[0]))
+    second = None
     try:
-        suite = tmp_path / "head.yaml"
-        suite.write_text(f"extends: {REPO / 'suites' / 'ci.yaml'}\nname: head\nmethods: [object_frame]\n"
-                         "eval: {episodes: 1}\ntraces: {episodes: 0}\n")
         deadline = time.time() + 90
-        while True:  # wait for the head to accept drivers
-            proc = _run(["run", str(suite), "--results", str(tmp_path), "--no-progress",
-                         "--address", f"127.0.0.1:{port}"], ci_run["cache"], check=False, timeout=300)
-            if proc.returncode == 0 or time.time() > deadline:
+        while True:  # the second node joins once the head accepts nodes
+            second = _ray_node([f"--address=127.0.0.1:{port}"], env(nodes[1]))
+            time.sleep(5)
+            if second.poll() is None or time.time() > deadline:
                 break
-            time.sleep(3)
-        assert proc.returncode == 0, proc.stdout + proc.stderr
-        events = read_events(tmp_path / "head")
-        assert [e["event"] for e in events].count("cell_done") == 1
-        start = next(e for e in events if e["event"] == "run_start")
-        assert start["address"] == f"127.0.0.1:{port}"
+        assert second.poll() is None, second.stdout.read().decode()
+        results = tmp_path / "results"
+        proc = _run(["run", "suites/ci.yaml", "--results", str(results), "--no-progress",
+                     "--address", f"127.0.0.1:{port}"], cache, timeout=600)
     finally:
-        _kill_group(head, signal.SIGTERM)
+        for node in (second, head):
+            if node is not None:
+                _kill_group(node, signal.SIGTERM)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    events = read_events(results / "ci")
+    assert next(e for e in events if e["event"] == "run_start")["address"] == f"127.0.0.1:{port}"
+    trained = [e["key"] for e in events if e["event"] == "stream_trained"]
+    assert len(trained) == len(set(trained)) == 4 and not any(e["event"] == "retry" for e in events)
+    # the second node ran work: its node cache holds the demo set and streams sent to it, verified
+    demos = list((nodes[1] / "demos").glob("*/*"))
+    assert demos, "no job ran on the second node"
+    for folder in demos:
+        verify_folder(folder, "")
+    for stream in (nodes[1] / "streams").rglob("*.safetensors"):
+        assert stream.read_bytes() == (cache / stream.relative_to(nodes[1])).read_bytes()
+    # cell by cell, the same episodes as the local run
+    local = pd.read_parquet(ci_run["dir"] / "table.parquet").set_index("key")
+    remote = pd.read_parquet(results / "ci" / "table.parquet").set_index("key")
+    assert set(remote.index) == set(local.index) and set(remote["status"]) == {"done"}
+    for key in remote.index:
+        a = pd.read_parquet(ci_run["dir"] / "cells" / key / "episodes.parquet").drop(columns="wall_time")
+        b = pd.read_parquet(results / "ci" / "cells" / key / "episodes.parquet").drop(columns="wall_time")
+        pd.testing.assert_frame_equal(a, b)
 
 
 def _overwrite(path: Path, n: int = 4096) -> None:
