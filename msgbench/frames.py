@@ -33,7 +33,7 @@ def resolve_frame(name: str, held: dict[str, torch.Tensor]) -> torch.Tensor:
     """World pose (B, 7) of frame ``name`` from the held frame poses (name -> (B, 7)), wxyz, metres."""
     if name == WORLD_FRAME:
         ref = next(iter(held.values()))
-        return g.identity_pose(ref.shape[0], dtype=ref.dtype)
+        return g.identity_pose(ref.shape[0], dtype=ref.dtype, device=ref.device)
     if name.startswith(ACPL_PREFIX):
         obj = name[len(ACPL_PREFIX):]
         return g.acpl_frame(held[obj], held[EE_FRAME][..., :3])

@@ -17,6 +17,7 @@ states (B, K, T, F, 8), stream f in its own frame and units; velocities (..., F,
 - ``fixed_left(q)``: ``p -> q * p`` for a q that stays fixed during a call.
 - ``source_noise(scale)``: ``eps -> scale * (R_0 eps_lin, eps_rot, eps_grip)``, unit noise
   in stream 0's (the source's) frame, so the Langevin sampler stays equivariant.
+- ``device``: where the streams' frames are, and with them every tensor of the call.
 
 Implemented by ``reference.ReferenceBackend`` (per stream, through ``msgbench.geometry``)
 and ``fused.FusedBackend`` (batched frame maps, the loop in the fields' float32).
@@ -36,7 +37,7 @@ HEADS = ("progress", "logvar")
 
 
 class Backend(abc.ABC):
-    """The shared part: the streams, the dtypes and the evaluation of the fields.
+    """The shared part: the streams, the dtypes, the device and the evaluation of the fields.
 
     Args:
         streams: F FrameStreams (``compose.streams``), stream 0 the source.
@@ -50,12 +51,13 @@ class Backend(abc.ABC):
         self.F = len(self.streams)
         self.dtype = dtype
         self.out = self.streams[0].prior.dtype
+        self.device = self.streams[0].frame.device
         self._times: dict[float, torch.Tensor] = {}
 
     def time(self, t: float) -> torch.Tensor:
         """Flow time t as a scalar tensor of the loop's dtype (made once per value)."""
         if t not in self._times:
-            self._times[t] = torch.tensor(t, dtype=self.dtype)
+            self._times[t] = torch.tensor(t, dtype=self.dtype, device=self.device)
         return self._times[t]
 
     def evaluate(self, zm: torch.Tensor, t: float, *, heads: tuple = HEADS, velocity: bool = True):

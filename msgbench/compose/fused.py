@@ -47,10 +47,10 @@ def _unit_factors(streams) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each stream's unit rules as numbers, from ``policy.units`` itself: the scale of a
     velocity (alpha, which also scales positions), the model-unit origin in the frame
     (shift) and the logvar offset (2 log alpha); (F,), (F, 3) and (F,), float64."""
-    d = torch.float64
-    one, zero = torch.ones(1, dtype=d), torch.zeros(1, dtype=d)
+    d, dev = torch.float64, streams[0].frame.device
+    one, zero = torch.ones(1, dtype=d, device=dev), torch.zeros(1, dtype=d, device=dev)
     alpha = torch.cat([s.norm.to_world("velocity", one, linear=slice(0, 1)) for s in streams])
-    shift = torch.stack([s.norm.to_world("position", torch.zeros(3, dtype=d)) for s in streams])
+    shift = torch.stack([s.norm.to_world("position", torch.zeros(3, dtype=d, device=dev)) for s in streams])
     log_a2 = torch.cat([s.norm.to_world("logvar", zero, linear=slice(0, 1)) for s in streams])
     return alpha, shift, log_a2
 
@@ -59,7 +59,8 @@ class FrameMaps:
     """The F streams' world <-> model maps, built once per call in float64.
 
     ``get`` hands them out transposed for row vectors, shaped (B, 1, 1, F, n, n) so that
-    they broadcast over states (B, K, T, F', n) as ``z @ A + c``, in the dtype asked for.
+    they broadcast over states (B, K, T, F', n) as ``z @ A + c``, in the dtype asked for,
+    on the frames' device.
     The unit rules are ``policy.units``', read off its conversions (:func:`_unit_factors`)
     and folded into the matrices; the tests hold this backend equal to the reference.
     """
@@ -67,17 +68,17 @@ class FrameMaps:
     def __init__(self, streams: list[FrameStream]):
         d = torch.float64
         frames = torch.stack([s.frame.to(d) for s in streams], dim=1)  # (B, F, 7)
-        B, F = frames.shape[:2]
+        B, F, dev = *frames.shape[:2], frames.device
         R = g.quat_to_matrix(frames[..., 3:])  # (B, F, 3, 3)
         alpha, shift, log_a2 = _unit_factors(streams)
         alpha = alpha[None, :, None, None]
         shift = shift[None]  # (1, F, 3)
-        one = torch.ones(B, F, 1, 1, dtype=d)
-        eye3 = torch.eye(3, dtype=d).expand(B, F, 3, 3)
+        one = torch.ones(B, F, 1, 1, dtype=d, device=dev)
+        eye3 = torch.eye(3, dtype=d, device=dev).expand(B, F, 3, 3)
         L = k.left_matrix(frames[..., 3:])  # q_f * .
         # the world position of the model-unit origin
         origin = frames[..., :3] + (R @ shift.expand(B, F, 3)[..., None])[..., 0]
-        zero5 = torch.zeros(B, F, 5, dtype=d)
+        zero5 = torch.zeros(B, F, 5, dtype=d, device=dev)
         # column-vector forms, then transposed for rows
         to_world = _block(alpha * R, L, one)
         to_model = _block(R.transpose(-1, -2) / alpha, L.transpose(-1, -2), one)  # L(q^-1) = L(q)^T
@@ -88,7 +89,7 @@ class FrameMaps:
             "to_world": to_world, "c_world": c_world, "to_model": to_model, "c_model": c_model,
             "vel": _block(alpha * R, eye3, one[..., :1, :1]),
             "rot2": R.square(),  # diag(R S R^T) = (R o R) diag(S)
-            "src": _block(R[:, :1], torch.eye(4, dtype=d).expand(B, 1, 4, 4)),  # source frame, noise
+            "src": _block(R[:, :1], torch.eye(4, dtype=d, device=dev).expand(B, 1, 4, 4)),  # source frame, noise
         }
         self.log_a2 = log_a2
         self._cast: dict = {}

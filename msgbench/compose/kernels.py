@@ -23,11 +23,12 @@ import msgbench.geometry as g
 
 
 @cache
-def _hamilton_table(dtype: torch.dtype) -> torch.Tensor:
+def _hamilton_table(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """(16, 4): row 4 j + k holds e_j * e_k, so ``a * b = outer(a, b).flatten() @ table``.
 
-    Built from ``geometry.quat_mul`` on the basis quaternions: no hand-typed signs."""
-    eye = torch.eye(4, dtype=torch.float64)
+    Built from ``geometry.quat_mul`` on the basis quaternions: no hand-typed signs. Its
+    entries are 0 and +-1, the same on every device; one table per (dtype, device)."""
+    eye = torch.eye(4, dtype=torch.float64, device=device)
     table = g.quat_mul(eye[:, None, :].expand(4, 4, 4), eye[None, :, :].expand(4, 4, 4))
     return table.reshape(16, 4).to(dtype)
 
@@ -35,12 +36,12 @@ def _hamilton_table(dtype: torch.dtype) -> torch.Tensor:
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product a * b. a, b: (..., 4) wxyz, broadcastable -> (..., 4)."""
     outer = (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
-    return outer @ _hamilton_table(outer.dtype)
+    return outer @ _hamilton_table(outer.dtype, outer.device)
 
 
 def left_matrix(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) wxyz -> (..., 4, 4) L with ``L @ p = q * p`` (for a q that stays fixed)."""
-    table = _hamilton_table(q.dtype).reshape(4, 4, 4)  # [j, k, i]
+    table = _hamilton_table(q.dtype, q.device).reshape(4, 4, 4)  # [j, k, i]
     return torch.einsum("...j,jki->...ik", q, table)
 
 

@@ -27,7 +27,7 @@ def weighted_state_mean(states: torch.Tensor, w: torch.Tensor, *, quat: ModuleTy
     Raises:
         ValueError: a negative weight, or a dimension whose weights sum to 0.
     """
-    w = w.to(states.dtype).expand(*states.shape[:-1], 7)
+    w = w.to(states.device, states.dtype).expand(*states.shape[:-1], 7)
     total = w.sum(-2, keepdim=True)
     if bool((w < 0).any()) or bool((total[..., :6] <= 0).any()):
         raise ValueError("weights must be non-negative, with a positive total over the streams per pose dimension")

@@ -17,7 +17,7 @@ from msgbench.compose.streams import from_stream_model
 from msgbench.compose.weights import make_weighting
 from msgbench.frames import resolve_frame
 from msgbench.policy import rng
-from msgbench.policy.api import EXEC_HORIZON, Chunk, Diagnostics, episode_rows
+from msgbench.policy.api import EXEC_HORIZON, Chunk, Diagnostics, episode_rows, index_rows
 from msgbench.policy.single import SingleStreamPolicy, binary_gripper, stream_inputs
 from msgbench.policy.stream import StreamModel
 
@@ -70,6 +70,10 @@ class MSGPolicy:
     particle's (particle 0), conditioned on the true EE pose; with K > 1 the others are
     conditioned on their virtual poses, kept across calls and skill transitions and
     re-drawn only at reset (a new episode).
+
+    Every tensor of a call is on ee_pose's device (the streams must be there too); the
+    rows' bookkeeping (skills, episodes, which episodes have virtual poses) stays on the
+    CPU (``policy.api.index_rows``), and the draws are the CPU generators', moved.
     """
 
     def __init__(self, skills: list[list[StreamModel]], config: ComposeConfig | None = None, *,
@@ -106,7 +110,7 @@ class MSGPolicy:
     @torch.no_grad()
     def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
         B, T = ee_pose.shape[0], self.skills[0][0].cfg.horizon
-        episodes = episode_rows(episodes, B)
+        episodes, skill = episode_rows(episodes, B), index_rows(skill)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         diag: Diagnostics | None = None
@@ -165,13 +169,14 @@ class MSGPolicy:
         N = self.episodes or int(episodes.max()) + 1
         if self.virtual is None or self.virtual.shape[0] < N:
             self.virtual = ee_pose.new_zeros(N, K, 7)
-            self.virtual_ready = torch.zeros(N, dtype=torch.bool)
+            self.virtual_ready = torch.zeros(N, dtype=torch.bool)  # cpu: bookkeeping, indexed by episodes
         new = ~self.virtual_ready[episodes]
         if bool(new.any()):
             fresh = episodes[new]
             if self.start_poses is not None:
-                idx = rng.randint(len(self.start_poses), (len(fresh), K), generator=rng.rows(self.generator, fresh))
-                self.virtual[fresh] = self.start_poses.to(ee_pose.dtype)[idx]
+                idx = rng.randint(len(self.start_poses), (len(fresh), K), generator=rng.rows(self.generator, fresh),
+                                  device=ee_pose.device)
+                self.virtual[fresh] = self.start_poses.to(ee_pose.device, ee_pose.dtype)[idx]
             else:
                 self.virtual[fresh] = ee_pose[new][:, None].expand(-1, K, 7)
             self.virtual_ready[fresh] = True

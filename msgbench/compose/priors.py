@@ -31,6 +31,10 @@ class _Isotropic(abc.ABC):
     def dtype(self) -> torch.dtype:
         return self.components().dtype
 
+    @property
+    def device(self) -> torch.device:
+        return self.components().device
+
     @abc.abstractmethod
     def components(self) -> torch.Tensor:
         """(B, M, T, 8): the component means (M = 1 for a Gaussian)."""
@@ -42,12 +46,12 @@ class _Isotropic(abc.ABC):
     def sample(self, K: int, generator: rng.Generator = None, *, quat: ModuleType = quaternion) -> torch.Tensor:
         """(B, K, T, 8) local model-unit draws (a mixture first picks a component per chunk)."""
         mean = self.centres(K, generator)
-        eps = rng.randn(mean.shape[0], K, mean.shape[2], 7, generator=generator, dtype=mean.dtype)
+        eps = rng.randn(mean.shape[0], K, mean.shape[2], 7, generator=generator, dtype=mean.dtype, device=mean.device)
         return perturb(mean, eps, self.pos_std, self.rot_std, self.grip_std, quat=quat)
 
     def world_std(self, norm: Normalizer) -> torch.Tensor:
-        """(3,) float64 stds in world units [pos m, rot rad, gripper] (``policy.units``)."""
-        std = torch.tensor([self.pos_std, self.rot_std, self.grip_std], dtype=torch.float64)
+        """(3,) float64 stds in world units [pos m, rot rad, gripper] (``policy.units``), on the means' device."""
+        std = torch.tensor([self.pos_std, self.rot_std, self.grip_std], dtype=torch.float64, device=self.device)
         return norm.to_world("std", std, linear=slice(0, 1))
 
 
@@ -102,8 +106,9 @@ class MixturePrior(_Isotropic):
         B, M = self.means.shape[:2]
         if M == 1:  # no index draw: one component then draws exactly as GaussianPrior
             return self.means[:, :1].expand(B, K, *self.means.shape[2:])
-        idx = rng.randint(M, (B, K), generator=generator)
-        return self.means[torch.arange(B)[:, None], idx]
+        dev = self.means.device
+        idx = rng.randint(M, (B, K), generator=generator, device=dev)
+        return self.means[torch.arange(B, device=dev)[:, None], idx]
 
     def centres(self, K: int, generator: rng.Generator = None) -> torch.Tensor:
         return self.pick(K, generator)

@@ -41,9 +41,9 @@ def group_to_dims(x: torch.Tensor) -> torch.Tensor:
 def pad_components(components: list[torch.Tensor], dim: int) -> tuple[torch.Tensor, torch.Tensor]:
     """F tensors with M_f components along ``dim`` -> one tensor with M = max M_f there,
     stacked over F at -2, and a mask (F, M) of the real components (the padding repeats
-    each stream's first component; its responsibility is set to 0)."""
+    each stream's first component; its responsibility is set to 0), on the components' device."""
     M = max(c.shape[dim] for c in components)
-    mask = torch.zeros(len(components), M, dtype=torch.bool)
+    mask = torch.zeros(len(components), M, dtype=torch.bool, device=components[0].device)
     padded = []
     for f, c in enumerate(components):
         mask[f, :c.shape[dim]] = True
@@ -71,7 +71,8 @@ class PriorStats:
         std = torch.stack([s.prior.world_std(s.norm) for s in streams])
         if not any(isinstance(s.prior, MixturePrior) for s in streams):
             mean = torch.stack([s.prior.particle_means() for s in streams], dim=-2).to(torch.float64)
-            return cls(backend.to_world(mean).unsqueeze(-2), torch.ones(len(streams), 1, dtype=torch.bool), std, False)
+            mask = torch.ones(len(streams), 1, dtype=torch.bool, device=mean.device)
+            return cls(backend.to_world(mean).unsqueeze(-2), mask, std, False)
         local, mask = pad_components([s.prior.components() for s in streams], dim=1)  # (B, M, T, F, 8)
         means = backend.to_world(local.to(torch.float64)).permute(0, 2, 3, 1, 4)[:, None]
         return cls(means, mask, std, True)
@@ -101,9 +102,11 @@ class PriorScores:
         var = group_to_dims(stats.std ** 2)  # (F, 7) float64
         self.var = var.to(dtype)
         if self.mixture:
-            self.log_mask = torch.zeros(stats.mask.shape, dtype=dtype).masked_fill(~stats.mask, float("-inf"))
+            zeros = torch.zeros(stats.mask.shape, dtype=dtype, device=stats.mask.device)
+            self.log_mask = zeros.masked_fill(~stats.mask, float("-inf"))
             self._var64 = var
-            self._c2 = var if data_scale is None else group_to_dims(torch.tensor(data_scale, dtype=torch.float64) ** 2)
+            c = None if data_scale is None else torch.tensor(data_scale, dtype=torch.float64, device=var.device)
+            self._c2 = var if c is None else group_to_dims(c ** 2)
             self._resp: dict[float, torch.Tensor] = {}
 
     @classmethod
@@ -152,7 +155,7 @@ def mixture_scores(Z: torch.Tensor, v: torch.Tensor, t, mus: list[torch.Tensor],
     means, mask = pad_components(list(mus), dim=-2)
     means = means.transpose(-3, -2)  # (B, 1, T, F, M, 8)
     c = None if data_scale is None else tuple(float(x) for x in data_scale)
-    scores = PriorScores(PriorStats(means, mask, std.to(torch.float64), True), c, Z.dtype)
+    scores = PriorScores(PriorStats(means, mask, std.to(means.device, torch.float64), True), c, Z.dtype)
     t = float(t)
     return scores(Z, v, t, scores.scale(t))
 

@@ -83,15 +83,15 @@ class Solver:
             endpoints = b.euler(Z, v, 1.0 - t)
         lv_world = b.logvar_to_world(lv) if need == "logvar" and lv is not None else None
         ws, wv = self.weighting(WeightInputs(progress=prog, logvar=lv_world, endpoints=endpoints), b.F)
-        return ws.to(b.dtype), wv.to(b.dtype)
+        return ws.to(b.device, b.dtype), wv.to(b.device, b.dtype)  # fixed weights come as they were given
 
     def final_weights(self, samples: torch.Tensor, prog, lv) -> torch.Tensor:
         """Velocity weights (..., F, 7) of the final mean, in the output dtype, from the heads
-        at t = 1 and the F world samples (B, K, T, F, 8) as the endpoints."""
+        at t = 1 and the F world samples (B, K, T, F, 8) as the endpoints; on the backend's device."""
         b = self.backend
         lv_world = None if lv is None else b.logvar_to_world(lv.to(b.out))
         prog = None if prog is None else prog.to(b.out)
-        return self.weighting(WeightInputs(progress=prog, logvar=lv_world, endpoints=samples), b.F)[1]
+        return self.weighting(WeightInputs(progress=prog, logvar=lv_world, endpoints=samples), b.F)[1].to(b.device)
 
     def result(self, state, progress, weights, samples, states) -> ComposeResult:
         def cast(x):
@@ -126,7 +126,7 @@ class Solver:
         per group (s^2: the streams' mean prior variance; c: the data scale, default s)."""
         b, cfg = self.backend, self.cfg
         s2 = (scores.std ** 2).mean(0)  # (3,) float64
-        c2 = s2 if cfg.data_scale is None else torch.tensor(cfg.data_scale, dtype=torch.float64) ** 2
+        c2 = s2 if cfg.data_scale is None else torch.tensor(cfg.data_scale, dtype=torch.float64, device=s2.device) ** 2
         h = group_to_dims(cfg.eta * ((1 - t) ** 2 * s2 + t ** 2 * c2))  # (7,)
         noise = b.source_noise((2 * h).sqrt())
         h, scale = h.to(b.dtype), scores.scale(t)
@@ -134,7 +134,7 @@ class Solver:
             v, prog, lv = self.world(Z, t)
             w_score, _ = self.weights(Z, v, t, prog, lv)
             score = (w_score * scores(Z, v, t, scale)).sum(-2, keepdim=True)  # (B, K, T, 1, 7)
-            eps = rng.randn(*Z.shape[:-1], 7, generator=self.generator, dtype=b.out).to(b.dtype)
+            eps = rng.randn(*Z.shape[:-1], 7, generator=self.generator, dtype=b.out, device=Z.device).to(b.dtype)
             Z = b.euler(Z, h * score + noise(eps), 1.0)
         return Z
 

@@ -108,7 +108,7 @@ class FrameStream:
     # ------------------------------------------------------------ evaluation
     def evaluate(self, z_world: torch.Tensor, t: torch.Tensor) -> StreamEval:
         """The stream at a shared world state: world velocity (and heads), (B, K, T, ·)."""
-        out = self.field(self.to_model(z_world), torch.as_tensor(t, dtype=z_world.dtype))
+        out = self.field(self.to_model(z_world), torch.as_tensor(t, dtype=z_world.dtype, device=z_world.device))
         return StreamEval(
             velocity=self.velocity_to_world(out.velocity),
             progress=out.progress,
@@ -157,7 +157,7 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
     """
     pc = model.cfg.prior
     B, T = ee_local.shape[0], model.cfg.horizon
-    dt = ee_local.dtype
+    dt, dev = ee_local.dtype, ee_local.device
     if pc.kind == "pose":
         poses = ee_local[:, None] if particle_poses is None else particle_poses.to(dt)  # (B, K', 7)
         K = poses.shape[1]
@@ -166,11 +166,11 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
                     grip_now.to(dt)[:, None, None, None].expand(B, K, T, 1))
         prior = GaussianPrior(mean[:, 0] if particle_poses is None else mean, *model_std(pc, model.norm))
     elif pc.kind == "standard":
-        mean = torch.zeros(B, T, 8, dtype=dt)
+        mean = torch.zeros(B, T, 8, dtype=dt, device=dev)
         mean[..., 3] = 1.0
         prior = GaussianPrior(mean, *model_std(pc, model.norm))
     elif pc.kind == "mixture":
-        prior = mixture_prior(model, B, dt)
+        prior = mixture_prior(model, B, dt, dev)
     else:
         raise ValueError(f"stream {model.name}: unknown prior {pc.kind!r}")
     base = model.condition(ee_local, grip_now, context) if cond is None else None
@@ -178,8 +178,9 @@ def from_stream_model(model, frame: torch.Tensor, ee_local: torch.Tensor, grip_n
     return FrameStream(ModelField(model, base, cond), frame, prior, norm=model.norm, name=model.name, dtype=dtype)
 
 
-def mixture_prior(model, B: int, dtype: torch.dtype) -> MixturePrior:
-    """A ``mixture``-prior StreamModel's prior as a MixturePrior, (B, M, T, 8) local model units.
+def mixture_prior(model, B: int, dtype: torch.dtype, device: torch.device | str | None = None) -> MixturePrior:
+    """A ``mixture``-prior StreamModel's prior as a MixturePrior, (B, M, T, 8) local model units,
+    on ``device`` (the demo frame poses are moved there; None: where they are).
 
     ``policy.priors.sample_prior`` draws a world pose N(center, pos_std^2 I) with body
     rotation noise Exp(N(0, rot_std^2 I)) about the center's rotation, and maps it into a
@@ -189,10 +190,11 @@ def mixture_prior(model, B: int, dtype: torch.dtype) -> MixturePrior:
     mix = model.mixture
     if mix is None:
         raise ValueError(f"stream {model.name}: a mixture-prior stream needs its MixtureData (demo frame poses)")
-    frames = mix.frames.to(dtype)
-    local = g.to_local(mix.center.to(dtype).expand(len(frames), 7), frames)  # (M, 7)
+    frames = mix.frames.to(device=device, dtype=dtype)
+    local = g.to_local(mix.center.to(frames.device, dtype).expand(len(frames), 7), frames)  # (M, 7)
     T = model.cfg.horizon
-    means = join(model.norm.to_model("position", local[:, :3]), local[:, 3:], torch.zeros(len(frames), 1, dtype=dtype))
+    zero = torch.zeros(len(frames), 1, dtype=dtype, device=frames.device)
+    means = join(model.norm.to_model("position", local[:, :3]), local[:, 3:], zero)
     means = means[None, :, None].expand(B, len(frames), T, 8)
     return MixturePrior(means, *model_std(model.cfg.prior, model.norm, mix))
 

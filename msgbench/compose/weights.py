@@ -47,7 +47,7 @@ def to_velocity_dims(w: torch.Tensor) -> torch.Tensor:
     mean position weight; G=1 is one scalar per stream. A 1-D tensor (F,) is read as
     scalar weights per stream.
     """
-    w = torch.as_tensor(w)
+    w = torch.as_tensor(w)  # cpu: Python weights have no device to follow; a tensor keeps its own
     if w.ndim == 1:
         w = w[:, None]
     G = w.shape[-1]
@@ -158,6 +158,12 @@ class WeightInputs:
     logvar: torch.Tensor | None = None
     endpoints: torch.Tensor | None = None
 
+    @property
+    def device(self) -> torch.device | None:
+        """The inputs' device (fixed weights are put there), or None when none is given."""
+        given = [x for x in (self.progress, self.logvar, self.endpoints) if x is not None]
+        return given[0].device if given else None
+
 
 @dataclasses.dataclass(frozen=True)
 class Weighting:
@@ -194,7 +200,7 @@ class Weighting:
     def raw(self, inputs: WeightInputs, n_streams: int) -> torch.Tensor:
         """Weights (..., F, 7), normalised over streams unless ``normalise=False``."""
         if self.name == "fixed":
-            w = to_velocity_dims(torch.as_tensor(self.fixed))
+            w = to_velocity_dims(torch.as_tensor(self.fixed, device=inputs.device))
             if w.shape[-2] != n_streams:
                 raise ValueError(f"fixed weights are for {w.shape[-2]} streams, got F={n_streams}")
             return normalise_over_streams(w) if self.normalise else w
@@ -234,4 +240,4 @@ def make_weighting(spec: str | Weighting | torch.Tensor, *, normalise: bool = Tr
         return spec
     if isinstance(spec, str):
         return Weighting(spec, normalise=normalise)
-    return Weighting("fixed", normalise=normalise, fixed=torch.as_tensor(spec))
+    return Weighting("fixed", normalise=normalise, fixed=torch.as_tensor(spec))  # cpu: config; moved where used

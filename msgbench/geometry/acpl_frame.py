@@ -24,8 +24,8 @@ def acpl_frame(obj_pose: torch.Tensor, ee_pos: torch.Tensor, eps: float = 1e-9) 
     d = ee_pos - obj_pose[..., :3]
     d = torch.stack([d[..., 0], d[..., 1], torch.zeros_like(d[..., 0])], dim=-1)
     n = d.norm(dim=-1, keepdim=True)
-    x = torch.where(n > eps, d / n.clamp_min(eps), torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype))
-    z = torch.tensor([0.0, 0.0, 1.0], dtype=d.dtype).expand_as(x)
+    x = torch.where(n > eps, d / n.clamp_min(eps), torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype, device=d.device))
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=d.dtype, device=d.device).expand_as(x)
     y = torch.cross(z, x, dim=-1)
     rot = torch.stack([x, y, z], dim=-1)  # columns are the frame's axes in world
     return make_pose(obj_pose[..., :3], matrix_to_quat(rot))

@@ -108,11 +108,19 @@ class Policy(Protocol):
         ...
 
 
+def index_rows(index) -> torch.Tensor:
+    """A policy's row bookkeeping (skill per row, episode per row), from a sequence or an
+    index tensor on any device, as a CPU long tensor: it picks generators (a Python list),
+    is compared and indexed on the CPU, and a CPU index reads and writes tensors on any device."""
+    return torch.as_tensor(index, dtype=torch.long, device="cpu")  # cpu: row bookkeeping (see the docstring)
+
+
 def episode_rows(episodes: torch.Tensor | None, b: int) -> torch.Tensor:
-    """(b,) episode index of each input row: ``episodes``, or 0..b-1 when every episode is there."""
+    """(b,) episode index of each input row, on the CPU (:func:`index_rows`): ``episodes``,
+    or 0..b-1 when every episode is there."""
     if episodes is None:
-        return torch.arange(b)
-    episodes = torch.as_tensor(episodes, dtype=torch.long).reshape(-1)
+        return torch.arange(b)  # cpu: row bookkeeping (index_rows)
+    episodes = index_rows(episodes).reshape(-1)
     if len(episodes) != b:
         raise ValueError(f"episodes names {len(episodes)} episodes for {b} input rows")
     return episodes

@@ -62,11 +62,11 @@ def euler_step(z: torch.Tensor, v: torch.Tensor, dt: float | torch.Tensor) -> to
     return join(p + dt * v[..., :3], q_next / q_next.norm(dim=-1, keepdim=True), gr + dt * v[..., 6:])
 
 
-def time_grid(steps: int, dtype=torch.float64) -> torch.Tensor:
-    """steps + 1 equally spaced flow times from 0 to 1."""
+def time_grid(steps: int, dtype=torch.float64, device: torch.device | str | None = None) -> torch.Tensor:
+    """steps + 1 equally spaced flow times from 0 to 1 (on ``device``; None: the default device)."""
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
-    return torch.linspace(0.0, 1.0, steps + 1, dtype=dtype)
+    return torch.linspace(0.0, 1.0, steps + 1, dtype=dtype, device=device)
 
 
 def integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Tensor, *,
@@ -78,7 +78,7 @@ def integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0
         z0: (..., T, 8) prior sample.
         steps: number of Euler steps; required, there is no default here.
     """
-    ts = time_grid(steps, z0.dtype)
+    ts = time_grid(steps, z0.dtype, z0.device)
     z = z0
     for i in range(steps):
         z = euler_step(z, velocity(z, ts[i]), ts[i + 1] - ts[i])

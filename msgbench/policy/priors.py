@@ -85,8 +85,8 @@ def model_std(cfg: PriorConfig, norm: Normalizer, mixture: MixtureData | None = 
     if cfg.kind == "standard":
         return 1.0, cfg.rot_std, 1.0
     world_pos, grip = (cfg.pos_std, cfg.grip_std) if cfg.kind == "pose" else (mixture.pos_std, 1.0)
-    pos = norm.to_model("std", torch.tensor([world_pos], dtype=torch.float64), linear=slice(0, 1))
-    return float(pos), cfg.rot_std, grip
+    world = torch.tensor([world_pos], dtype=torch.float64)  # cpu: one number through policy.units, returned as a float
+    return float(norm.to_model("std", world, linear=slice(0, 1))), cfg.rot_std, grip
 
 
 def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, grip_now: torch.Tensor,
@@ -100,23 +100,23 @@ def sample_prior(cfg: PriorConfig, norm: Normalizer, ee_local: torch.Tensor, gri
         horizon: T.
         mixture: required for ``mixture``.
     """
-    B, dt = ee_local.shape[0], ee_local.dtype
+    B, dt, dev = ee_local.shape[0], ee_local.dtype, ee_local.device
     if cfg.kind == "mixture" and mixture is None:
         raise ValueError("the mixture prior needs MixtureData from the demos")
     shape = (B, horizon)
-    idx = rng.randint(len(mixture.frames), (B,), generator=generator) if cfg.kind == "mixture" else None
+    idx = rng.randint(len(mixture.frames), (B,), generator=generator, device=dev) if cfg.kind == "mixture" else None
     # three draws in this order (position, rotation, gripper): trained streams were seeded so
-    eps = torch.cat([rng.randn(*shape, n, generator=generator, dtype=dt) for n in (3, 3, 1)], dim=-1)
+    eps = torch.cat([rng.randn(*shape, n, generator=generator, dtype=dt, device=dev) for n in (3, 3, 1)], dim=-1)
     std = model_std(cfg, norm, mixture)
     if cfg.kind == "pose":
         center = norm.to_model("position", ee_local[:, :3])
         mean = join(center, ee_local[:, 3:], grip_now[:, None].to(dt))[:, None]
         return perturb(mean, eps, *std)
     if cfg.kind == "standard":
-        mean = torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 0], dtype=dt)
+        mean = torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 0], dtype=dt, device=dev)
         return perturb(mean, eps, *std)
     # mixture: a world draw around the demos' centre, read in a demo frame pose
-    center = torch.cat([mixture.center.to(dt), torch.zeros(1, dtype=dt)])
+    center = torch.cat([mixture.center.to(dev, dt), torch.zeros(1, dtype=dt, device=dev)])
     world = perturb(center, eps, mixture.pos_std, cfg.rot_std, 1.0)
-    local = g.to_local(world[..., :7], mixture.frames[idx].to(dt)[:, None])
+    local = g.to_local(world[..., :7], mixture.frames.to(dev, dt)[idx][:, None])
     return join(norm.to_model("position", local[..., :3]), local[..., 3:], world[..., 7:])

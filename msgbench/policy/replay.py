@@ -31,7 +31,7 @@ class DemoReplayPolicy:
     def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
         episodes = episode_rows(episodes, ee_pose.shape[0])
         idx = np.stack([self._next(int(e), int(k)) for e, k in zip(episodes, skill)])
-        as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+        as_t = lambda a: torch.as_tensor(a, dtype=torch.float64, device=ee_pose.device)  # noqa: E731
         return Chunk(poses=as_t(self.demo.target_pose[idx]), gripper=as_t(self.demo.gripper[idx]),
                      progress=as_t(self.progress[idx]))
 

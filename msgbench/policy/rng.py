@@ -5,6 +5,10 @@ generator, so an episode sees the same numbers whether it runs alone or beside o
 (docs/design.md, "Batch first"). Every policy and composer draws through :func:`randn` and
 :func:`randint`, which take either a plain ``torch.Generator`` (one stream for the whole
 tensor, as torch draws it) or :class:`EpisodeGenerators` (one stream per leading row).
+
+Draws are made on the generators' CPU and then moved to ``device`` (the caller's inputs'):
+the numbers of an episode are then the same on every device, bit for bit, and one CPU
+generator per episode costs nothing to keep (docs/design.md, "Devices").
 """
 
 from __future__ import annotations
@@ -71,17 +75,29 @@ def _check(source: EpisodeGenerators, shape: Sequence[int]) -> None:
         raise ValueError(f"a per-episode draw needs the batch first: shape {tuple(shape)} for {len(source)} episodes")
 
 
-def randn(*shape: int, generator=None, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """``torch.randn(*shape)``; with EpisodeGenerators, row b of the leading dim from episode b's generator."""
-    if isinstance(generator, EpisodeGenerators):
-        _check(generator, shape)
-        return torch.stack([torch.randn(*shape[1:], generator=g, dtype=dtype) for g in generator.generators])
-    return torch.randn(*shape, generator=generator, dtype=dtype)
+def _to(x: torch.Tensor, device) -> torch.Tensor:
+    return x if device is None else x.to(device)
 
 
-def randint(high: int, shape: Sequence[int], generator=None) -> torch.Tensor:
-    """``torch.randint(high, shape)``; with EpisodeGenerators, row b from episode b's generator."""
+def randn(*shape: int, generator=None, dtype: torch.dtype | None = None,
+          device: torch.device | str | None = None) -> torch.Tensor:
+    """``torch.randn(*shape)`` drawn on the CPU, then on ``device`` (None: left on the CPU);
+    with EpisodeGenerators, row b of the leading dim from episode b's generator."""
     if isinstance(generator, EpisodeGenerators):
         _check(generator, shape)
-        return torch.stack([torch.randint(high, tuple(shape[1:]), generator=g) for g in generator.generators])
-    return torch.randint(high, tuple(shape), generator=generator)
+        draws = [torch.randn(*shape[1:], generator=g, dtype=dtype)  # cpu: each episode's CPU generator
+                 for g in generator.generators]
+        return _to(torch.stack(draws), device)
+    return _to(torch.randn(*shape, generator=generator, dtype=dtype), device)  # cpu: on the CPU generator, then moved
+
+
+def randint(high: int, shape: Sequence[int], generator=None,
+            device: torch.device | str | None = None) -> torch.Tensor:
+    """``torch.randint(high, shape)`` drawn on the CPU, then on ``device`` (None: left on the
+    CPU); with EpisodeGenerators, row b from episode b's generator."""
+    if isinstance(generator, EpisodeGenerators):
+        _check(generator, shape)
+        draws = [torch.randint(high, tuple(shape[1:]), generator=g)  # cpu: each episode's CPU generator
+                 for g in generator.generators]
+        return _to(torch.stack(draws), device)
+    return _to(torch.randint(high, tuple(shape), generator=generator), device)  # cpu: on the CPU generator, then moved

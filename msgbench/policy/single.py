@@ -7,7 +7,7 @@ import torch
 import msgbench.geometry as g
 from msgbench.frames import resolve_frame
 from msgbench.policy import rng
-from msgbench.policy.api import Chunk, Diagnostics, episode_rows
+from msgbench.policy.api import Chunk, Diagnostics, episode_rows, index_rows
 from msgbench.policy.flow import STEPS
 from msgbench.policy.stream import StreamModel
 
@@ -46,8 +46,10 @@ class SingleStreamPolicy:
         self.generator = rng.for_episodes(self.seed, seeds)
 
     def predict(self, ee_pose, held, gripper, *, skill, episodes=None) -> Chunk:
+        """``policy.api.Policy.predict``: the chunk on ee_pose's device (the streams' too), the
+        rows' bookkeeping on the CPU (``policy.api.index_rows``)."""
         B, T = ee_pose.shape[0], self.streams[0].cfg.horizon
-        episodes = episode_rows(episodes, B)
+        episodes, skill = episode_rows(episodes, B), index_rows(skill)
         poses = ee_pose.new_zeros(B, T, 7)
         grip, prog = ee_pose.new_zeros(B, T), ee_pose.new_zeros(B, T)
         for k in torch.unique(skill).tolist():

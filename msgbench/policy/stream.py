@@ -73,6 +73,13 @@ def rot6d(quat: torch.Tensor) -> torch.Tensor:
     return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
 
 
+def _flow_times(t, z: torch.Tensor) -> torch.Tensor:
+    """A flow time for each of z's B rows: a scalar (number or 0-d tensor) becomes (B,)
+    float32 on z's device; a (B,) tensor is kept as it is, moved to z's device."""
+    t = torch.as_tensor(t, device=z.device)
+    return t.to(torch.float32).expand(z.shape[0]) if t.ndim == 0 else t
+
+
 @dataclasses.dataclass
 class StreamOutput:
     """velocity: (B, T, 7) model units; progress: (B, T); logvar: (B, T, L) model units."""
@@ -134,8 +141,7 @@ class StreamModel(nn.Module):
     # ------------------------------------------------------------ model
     def forward(self, z: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> StreamOutput:
         """z: (B, T, 8) model units; t: (B,) or scalar flow time; cond: (B, D)."""
-        B = z.shape[0]
-        t = torch.as_tensor(t, dtype=torch.float32).expand(B) if torch.as_tensor(t).ndim == 0 else t
+        t = _flow_times(t, z)
         dt = next(self.net.parameters()).dtype
         feats, t, cond = self.state_features(z).to(dt), t.to(dt), cond.to(dt)
         out = self.net(feats, t, cond).to(z.dtype)
@@ -149,8 +155,7 @@ class StreamModel(nn.Module):
     def forward_heads(self, z: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``forward``'s progress (B, T) and logvar (B, T, L) alone, without the velocity
         network: composers read only these at t = 1. Arguments as ``forward``."""
-        B = z.shape[0]
-        t = torch.as_tensor(t, dtype=torch.float32).expand(B) if torch.as_tensor(t).ndim == 0 else t
+        t = _flow_times(t, z)
         dt = next(self.net.parameters()).dtype
         heads = self.heads(self.state_features(z).to(dt), t.to(dt), cond.to(dt)).to(z.dtype)
         return torch.sigmoid(heads[..., 0]), heads[..., 1:]
@@ -174,7 +179,7 @@ class StreamModel(nn.Module):
         if z0 is None:
             z0 = self.prior_sample(ee_local, grip_now, generator)
         z1 = integrate(lambda z, t: self(z, t, cond).velocity, z0, steps=steps)
-        return z1, self(z1, torch.ones(()), cond)
+        return z1, self(z1, torch.ones((), device=z1.device), cond)
 
     # ------------------------------------------------------------ units
     def to_local_poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -17,6 +17,7 @@ import torch
 
 from msgbench.data.dataset import StreamSamples
 from msgbench.geometry import to_world
+from msgbench.policy import rng
 from msgbench.policy.flow import geodesic, target_velocity
 from msgbench.policy.priors import MixtureData
 from msgbench.policy.stream import StreamConfig, StreamModel
@@ -112,11 +113,12 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
         lv = grouped(lv)
     lv_target = model.norm.to_model("logvar", lv, linear=slice(0, 3 if cfg.logvar_dims == 6 else 1))
     M = len(samples)
-    vel_weight = torch.tensor([1.0] * 3 + [train.rotation_weight] * 3 + [1.0], dtype=x1.dtype)
+    vel_weight = torch.tensor([1.0] * 3 + [train.rotation_weight] * 3 + [1.0], dtype=x1.dtype, device=x1.device)
     for step in range(train.steps):
-        idx = torch.randint(M, (train.batch,), generator=gen)
+        # the draws are the CPU generator's (the same weights on every device), then moved
+        idx = rng.randint(M, (train.batch,), generator=gen, device=x1.device)
         z0 = model.prior_sample(samples.obs[idx], samples.gripper_now[idx], generator=gen)
-        t = torch.rand(len(idx), generator=gen, dtype=torch.float64)
+        t = torch.rand(len(idx), generator=gen, dtype=torch.float64).to(x1.device)  # cpu: the seeded CPU generator
         zt = geodesic(z0, x1[idx], t)
         out = model(zt, t, cond_all[idx])
         fm = ((out.velocity - target_velocity(z0, x1[idx])).square() * vel_weight).sum(-1).mean()
@@ -149,7 +151,7 @@ def flow_loss(model: StreamModel, samples: StreamSamples, *, seed: int = 0, repe
     total = 0.0
     for _ in range(repeats):
         z0 = model.prior_sample(samples.obs, samples.gripper_now, generator=gen)
-        t = torch.rand(len(samples), generator=gen, dtype=torch.float64)
+        t = torch.rand(len(samples), generator=gen, dtype=torch.float64).to(x1.device)  # cpu: the seeded CPU generator
         out = model(geodesic(z0, x1, t), t, cond)
         total += float((out.velocity - target_velocity(z0, x1)).square().sum(-1).mean())
     return total / repeats

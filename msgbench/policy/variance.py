@@ -76,9 +76,9 @@ def variance_table(poses: torch.Tensor, progress: torch.Tensor, demo: torch.Tens
     poses, progress = poses.to(torch.float64), progress.to(torch.float64)
     rows = [demo == d for d in ids]
     n = int(n_steps or torch.stack([r.sum() for r in rows]).median())
-    grid = (torch.arange(n, dtype=torch.float64) + 1) / n
+    grid = (torch.arange(n, dtype=torch.float64, device=poses.device) + 1) / n
     aligned = torch.stack([_resample(poses[r], progress[r], grid) for r in rows], 1)  # (N, D, 7)
-    mean = g.weighted_pose_mean(aligned, torch.ones(aligned.shape[:2], dtype=torch.float64))
+    mean = g.weighted_pose_mean(aligned, torch.ones(aligned.shape[:2], dtype=torch.float64, device=aligned.device))
     tangent = g.pose_log(mean.unsqueeze(1).expand_as(aligned), aligned)
     return VarianceTable(tangent.var(dim=1, unbiased=True).clamp_min(MIN_VAR).log())
 
