@@ -41,7 +41,7 @@ class VarianceTable:
         lo = x.floor().long().clamp(max=self.n_steps - 1)
         hi = (lo + 1).clamp(max=self.n_steps - 1)
         w = (x - lo.to(x.dtype))[..., None]
-        table = self.logvar.to(progress.dtype)
+        table = self.logvar.to(progress.device, progress.dtype)  # the table is plain data, not a module buffer
         return (1 - w) * table[lo] + w * table[hi]
 
 
