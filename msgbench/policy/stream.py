@@ -80,6 +80,31 @@ def _flow_times(t, z: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32).expand(z.shape[0]) if t.ndim == 0 else t
 
 
+# With EVAL_ROWS set, the networks run out of training over blocks of exactly that many
+# rows, the last block padded with copies of its first row (None, the default: the rows as
+# they come). oneDNN and MKL pick their kernels by the number of rows, so in float32 a
+# row's output changes by about 1e-7 with the rows beside it; over blocks of one size it is
+# the same whatever the batch, and float32 episodes then pass tests/test_batched_eval.py
+# (measured with EVAL_ROWS = 32 and float32 evaluation). It is off because on this CPU
+# float32 does not pay at the policy level (benchmarks/eval_dtype.py: 0.9-1.2x of float64
+# unblocked, 0.65-1.0x blocked, at 8 and 30 rows); it is the batch-invariant float32 path
+# for a device where float32 is the fast type.
+EVAL_ROWS: int | None = None
+
+
+def _in_blocks(net: nn.Module, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, rows: int | None):
+    if rows is None:
+        return net(x, t, cond)
+    n, out = x.shape[0], []
+    for start in range(0, n, rows):
+        parts = [x[start:start + rows], t[start:start + rows], cond[start:start + rows]]
+        pad = rows - parts[0].shape[0]
+        if pad:
+            parts = [torch.cat([p, p[:1].expand(pad, *p.shape[1:])]) for p in parts]
+        out.append(net(*parts)[:rows - pad])
+    return torch.cat(out)
+
+
 @dataclasses.dataclass
 class StreamOutput:
     """velocity: (B, T, 7) model units; progress: (B, T); logvar: (B, T, L) model units."""
@@ -144,8 +169,9 @@ class StreamModel(nn.Module):
         t = _flow_times(t, z)
         dt = next(self.net.parameters()).dtype
         feats, t, cond = self.state_features(z).to(dt), t.to(dt), cond.to(dt)
-        out = self.net(feats, t, cond).to(z.dtype)
-        heads = self.heads(feats, t, cond).to(z.dtype)
+        rows = None if self.training else EVAL_ROWS
+        out = _in_blocks(self.net, feats, t, cond, rows).to(z.dtype)
+        heads = _in_blocks(self.heads, feats, t, cond, rows).to(z.dtype)
         # The net predicts the angular velocity in the stream's frame; rotating it into the
         # body frame of z here spares the net from learning that rotation itself.
         omega = g.quat_rotate(g.quat_conj(z[..., 3:7]), out[..., 3:6])
@@ -157,7 +183,8 @@ class StreamModel(nn.Module):
         network: composers read only these at t = 1. Arguments as ``forward``."""
         t = _flow_times(t, z)
         dt = next(self.net.parameters()).dtype
-        heads = self.heads(self.state_features(z).to(dt), t.to(dt), cond.to(dt)).to(z.dtype)
+        heads = _in_blocks(self.heads, self.state_features(z).to(dt), t.to(dt), cond.to(dt),
+                           None if self.training else EVAL_ROWS).to(z.dtype)
         return torch.sigmoid(heads[..., 0]), heads[..., 1:]
 
     def prior_sample(self, ee_local: torch.Tensor, grip_now: torch.Tensor,

@@ -46,7 +46,9 @@ from msgbench.viz.record import record_episode
 # 1e-7 with the number of rows beside it (oneDNN/MKL pick kernels by batch size), and
 # contact physics grows that to centimetres within 30 steps: an episode's result would
 # depend on its batch. In float64 batched and lone episodes agree bit for bit (tests/
-# test_batched_eval.py). The cost is measured in benchmarks/eval_throughput.py.
+# test_batched_eval.py). Float32 over fixed row blocks (policy.stream.EVAL_ROWS) is batch-
+# invariant too, but on this CPU it is no faster at the policy level
+# (benchmarks/eval_dtype.py), so float64 stays.
 EVAL_DTYPE = torch.float64
 
 
