@@ -239,22 +239,31 @@ def _run_command(suite: str, tasks, seeds, episodes, batch) -> str:
 def validate(
     suite: str = typer.Argument(..., help="suite file (suites/*.yaml) or suite name"),
     json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes", '
-                                  '"estimate_s", "not_measured"}'),
+                                  '"estimate_s", "not_measured", "lower_bound", "left_out", "stages_s", '
+                                  '"floor_s", "floors_s", "ratios", "floor_not_measured", "evaluation_parts_s", '
+                                  '"notes", "workers", "measured"}'),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
     batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch)"),
     workers: int = typer.Option(None, "--workers", min=1, help="workers the estimate assumes (default: one per core)"),
+    measure: bool = typer.Option(False, "--measure", help="first measure every rate the estimate needs that is "
+                                 "not measured yet, a few seconds each (simulator and torch), and store it"),
     results: Path = RESULTS_OPTION,
 ) -> None:
     """Check a suite without running it: print its cell count, the work still to do and
-    its estimated wall time on this machine.
+    its estimated wall time on this machine, each stage's floor and their ratio.
 
     streams_to_train counts the distinct streams not yet in the cache; episodes counts
     the episodes of the cells not yet done. The estimate adds up rates measured by
-    earlier runs on this machine (kept in the cache, refreshed by every run) and names
-    the rates not measured yet. Exits 2 with the file, line and field of the first
-    problems if the suite is malformed.
+    earlier runs on this machine (kept in the cache, refreshed by every run); where a
+    rate is not measured yet the estimate is a lower bound ("at least"), and says what it
+    leaves out. A stage's floor is its bare work at this machine's bare rates: the
+    training steps' counted FLOPs at a bare forward+backward's GFLOP/s, the evaluation's
+    and the demos' env steps at the raw env's steps/s. With --measure, each missing rate
+    is measured first (a few training steps, env steps and policy calls; two demos per
+    task) and stored as provisional, so the estimate is whole before the first run.
+    Exits 2 with the file, line and field of the first problems if the suite is malformed.
     """
     import json
 
@@ -262,10 +271,21 @@ def validate(
     from msgbench.run.status import work_left
 
     s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
+    measured = []
+    if measure:
+        from msgbench.run.measure import measure_missing
+
+        measured = measure_missing(s, results / s.name, workers=workers,
+                                   echo=lambda line: typer.echo(line, err=json_out))
     work = work_left(s, results / s.name, workers=workers)
+    est = work["estimate"]
     if json_out:
         out = {k: work[k] for k in ("cells", "streams_to_train", "episodes")}
-        out.update(estimate_s=work["estimate"]["seconds"], not_measured=work["estimate"]["missing"])
+        out.update(estimate_s=est["seconds"], not_measured=est["missing"], lower_bound=est["lower_bound"],
+                   left_out=est["left_out"], stages_s=est["stages"], floor_s=est["floor_s"],
+                   floors_s=est["floors"], ratios=est["ratios"], floor_not_measured=est["floor_missing"],
+                   evaluation_parts_s=est["evaluation_parts"], notes=est["notes"], workers=est["workers"],
+                   measured=measured)
         typer.echo(json.dumps(out))
         return
     typer.echo(f"suite {s.name}: {work['cells']} cells ({len(s.tasks)} tasks x {len(s.demos)} demo counts x "
@@ -273,7 +293,7 @@ def validate(
     typer.echo(f"  streams: {work['streams']} distinct, {work['streams_to_train']} to train "
                f"({work['streams'] - work['streams_to_train']} cached)")
     typer.echo(f"  episodes: {work['episodes']} to run ({work['cells_done']} cells already done)")
-    for line in describe(work["estimate"]):
+    for line in describe(est):
         typer.echo(line)
 
 

@@ -164,7 +164,9 @@ def test_validate_json_counts(tmp_path):
     result = CliRunner().invoke(app, ["validate", str(path), "--json", "--results", str(tmp_path / "r")])
     assert result.exit_code == 0, result.output
     got = json.loads(result.stdout)
-    assert set(got) == {"cells", "streams_to_train", "episodes", "estimate_s", "not_measured"}
+    assert set(got) == {"cells", "streams_to_train", "episodes", "estimate_s", "not_measured", "lower_bound",
+                        "left_out", "stages_s", "floor_s", "floors_s", "ratios", "floor_not_measured",
+                        "evaluation_parts_s", "notes", "workers", "measured"}
     assert got["cells"] == 4 and got["episodes"] == 12
     # object_frame's two streams are MSG streams: 4 per seed, 2 seeds (the test cache is empty)
     assert got["streams_to_train"] <= 8

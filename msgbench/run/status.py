@@ -47,19 +47,39 @@ def stream_cached(job: StreamJob, cache: Path | None = None) -> bool:
     return _checkpoint_sound(job.path(n_samples(job, load_demo_set(job.demos.path(cache))), cache))
 
 
-def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers: int | None = None) -> dict[str, Any]:
-    """What a run would do now: cells not done (missing, failed or corrupt), the demo sets
-    and streams not in the cache (or damaged there), their episodes, and the estimated
-    wall time of it all from the measured rates (``run.rates``) on ``workers`` workers
-    (default: one per core)."""
+def work_todo(suite: Suite, suite_dir: Path, cache: Path | None = None):
+    """What a run would do now: (plan, the cells not done (missing, failed or corrupt), the
+    demo sets not in the cache (or damaged there), the streams not in the cache)."""
     plan = make_plan(suite)
     todo = [c for c in plan.cells if cell_status(suite_dir, c.key) != DONE]
     streams = {j.id: j for c in todo for s in c.streams for j in s}
     demos = {c.demos.key: c.demos for c in todo}
     to_train = [j for j in streams.values() if not stream_cached(j, cache)]
     to_record = [j for j in demos.values() if not demos_cached(j, cache)]
+    return plan, todo, to_record, to_train
+
+
+def epoch_budget_steps(stream_jobs, cache: Path | None = None) -> dict[str, int]:
+    """Stream job id -> step count, for the epoch budgets whose demos are in the cache."""
+    out: dict[str, int] = {}
+    loaded: dict[str, Any] = {}
+    for job in stream_jobs:
+        if job.epochs is None or not demos_cached(job.demos, cache):
+            continue
+        if job.demos.key not in loaded:
+            loaded[job.demos.key] = load_demo_set(job.demos.path(cache))
+        out[job.id] = job.train_config(n_samples(job, loaded[job.demos.key])).steps
+    return out
+
+
+def work_left(suite: Suite, suite_dir: Path, cache: Path | None = None, workers: int | None = None) -> dict[str, Any]:
+    """What a run would do now (:func:`work_todo`): cells not done, the demo sets and
+    streams to make, their episodes, and the estimated wall time of it all from the
+    measured rates (``run.rates``) on ``workers`` workers (default: one per core), with
+    each stage's floor."""
+    plan, todo, to_record, to_train = work_todo(suite, suite_dir, cache)
     est = rates.estimate(plan, todo, to_record, to_train, rates.load_rates(cache),
-                         workers=workers or os.cpu_count() or 1)
+                         workers=workers or os.cpu_count() or 1, steps=epoch_budget_steps(to_train, cache))
     return dict(cells=len(plan.cells), cells_done=len(plan.cells) - len(todo),
                 streams=len(plan.stream_jobs), streams_to_train=len(to_train), demos_to_record=len(to_record),
                 episodes=sum(len(c.eval_seeds) for c in todo), estimate=est)
