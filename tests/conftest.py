@@ -30,3 +30,41 @@ def pick_demos(demo_cache):
     from msgbench.tasks.registry import get_task
 
     return get_demos(get_task("PickCube"), 3, 0, root=demo_cache)
+
+
+@pytest.fixture(scope="session")
+def trained_streams(demo_cache):
+    """``trained_streams(stream_set)``: the streams of a set of tests/streams.py, each trained
+    once per session into the session's cache, by the first test that asks for it."""
+    from tests.streams import TrainedStreams
+
+    sets = {}
+
+    def get(stream_set):
+        if stream_set not in sets:
+            sets[stream_set] = TrainedStreams(stream_set, demo_cache)
+        return sets[stream_set]
+
+    return get
+
+
+@pytest.fixture
+def msgbench_cli(monkeypatch):
+    """``msgbench_cli(*args, env=None)``: the ``msgbench`` command run in this process through
+    click's test runner (the command's own code, its exit code and its stdout and stderr
+    apart: ``.exit_code``, ``.stdout``, ``.stderr``), from the repository root, as the
+    subprocess tests run it. An exception the command does not handle fails the test with
+    its traceback. For a check where the process matters (a hang, a lock held by another
+    process, what an import pulls in) the tests start a real process instead."""
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from msgbench.cli import app
+
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+
+    def invoke(*args, env: dict | None = None):
+        return CliRunner().invoke(app, [str(a) for a in args], env=env, catch_exceptions=False)
+
+    return invoke

@@ -1,7 +1,8 @@
 """Batched evaluation: an episode's result does not depend on its batch or its neighbours.
 
-Real PickCube demos, real (tiny) trained streams, real ManiSkill envs: the same 4 seeds as
-one batch of 4 and as 4 batches of 1 give the same successes, steps and executed actions.
+Real PickCube demos, real (tiny) trained streams (the session's MLP set, tests/streams.py),
+real ManiSkill envs: the same 4 seeds as one batch of 4 and as 4 batches of 1 give the same
+successes, steps and executed actions.
 """
 
 import pytest
@@ -9,16 +10,14 @@ import torch
 
 from msgbench.compose.config import ComposeConfig
 from msgbench.compose.policy import MSGPolicy
-from msgbench.policy.baselines import baseline_streams, msg_streams
+from msgbench.policy.baselines import baseline_streams
 from msgbench.policy.replay import DemoReplayPolicy
 from msgbench.policy.single import SingleStreamPolicy
-from msgbench.policy.store import get_stream
-from msgbench.policy.stream import StreamConfig
-from msgbench.policy.train import TrainConfig
 from msgbench.run.stages import EVAL_DTYPE
 from msgbench.tasks.env import make_env, make_envs, read_frames
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
+from tests.streams import MLP
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 SEEDS = [VAL_SEED_START + i for i in range(4)]
@@ -27,12 +26,8 @@ ACTION_TOL = 1e-5
 
 
 @pytest.fixture(scope="module")
-def skills(pick_demos, demo_cache):
-    torch.set_num_threads(1)
-    spec = get_task("PickCube")
-    train = TrainConfig(steps=150, batch=64)
-    return [[get_stream(pick_demos, c, StreamConfig(), train, root=demo_cache)[0].to(EVAL_DTYPE) for c in skill]
-            for skill in msg_streams(spec)]
+def skills(trained_streams):
+    return [[s.to(EVAL_DTYPE) for s in skill] for skill in trained_streams(MLP).skills()]
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +36,14 @@ def envs():
     batch = make_envs(spec, len(SEEDS))
     yield batch
     batch.close()
+
+
+@pytest.fixture(scope="module")
+def env():
+    """One plain env, for the episodes run alone (each reset from its seed)."""
+    single = make_env(get_task("PickCube"))
+    yield single
+    single.close()
 
 
 def _policies(skills, pick_demos):
@@ -68,15 +71,11 @@ def _actions(ep) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("name", ["object_frame", "msg_ensemble", "msg_mcmc", "particle_2d", "replay"])
-def test_an_episode_is_the_same_alone_and_in_a_batch(name, skills, pick_demos, envs):
+def test_an_episode_is_the_same_alone_and_in_a_batch(name, skills, pick_demos, envs, env):
     spec = get_task("PickCube")
     policy = _policies(skills, pick_demos)[name]
     together = run_episodes(spec, envs, policy, SEEDS, ROLLOUT)
-    env = make_env(spec)
-    try:
-        alone = [run_episodes(spec, env, policy, [s], ROLLOUT)[0] for s in SEEDS]
-    finally:
-        env.close()
+    alone = [run_episodes(spec, env, policy, [s], ROLLOUT)[0] for s in SEEDS]
     for a, b in zip(together, alone):
         assert (a.seed, a.success, a.steps, a.skill_timeouts) == (b.seed, b.success, b.steps, b.skill_timeouts)
         assert torch.equal(a.skill, b.skill)

@@ -1,6 +1,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from msgbench.compose.config import MCMC_STEPS
 
 
@@ -24,32 +26,37 @@ def test_import_is_cheap():
     assert proc.stdout.strip() == ""
 
 
-def _cli(*args):
-    proc = subprocess.run([sys.executable, "-m", "msgbench", *args], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
+@pytest.fixture
+def cli(msgbench_cli):
+    """The stdout of a `msgbench` command that succeeds (run in this process)."""
+    def run(*args):
+        result = msgbench_cli(*args)
+        assert result.exit_code == 0, result.output
+        return result.stdout
+
+    return run
 
 
-def test_tables_do_not_wrap_through_a_pipe():
-    # stdout is a pipe here: a row stays on one line, so grep finds the whole row
-    rows = [line for line in _cli("list", "tasks").splitlines() if "PegInsertionSide" in line]
+def test_tables_do_not_wrap_through_a_pipe(cli):
+    # stdout is not a terminal here, as in a pipe: a row stays on one line, so grep finds the whole row
+    rows = [line for line in cli("list", "tasks").splitlines() if "PegInsertionSide" in line]
     assert len(rows) == 1
     assert "PegInsertionSide-v1" in rows[0] and "insert: peg, hole" in rows[0]
     assert all("\x1b[" not in line for line in rows)  # no colour codes in a file
 
 
-def test_list_commands_print_json():
+def test_list_commands_print_json(cli):
     import json
 
-    tasks = {t["task"]: t for t in json.loads(_cli("list", "tasks", "--json"))}
+    tasks = {t["task"]: t for t in json.loads(cli("list", "tasks", "--json"))}
     peg = tasks["PegInsertionSide"]
     assert peg["env_id"] == "PegInsertionSide-v1" and peg["objects"] == ["peg", "box"]
     assert peg["skills"] == [{"name": "grasp", "stream_frames": ["EE", "peg"]},
                             {"name": "insert", "stream_frames": ["peg", "hole"]}]
-    methods = json.loads(_cli("list", "methods", "--json"))
+    methods = json.loads(cli("list", "methods", "--json"))
     assert "object_frame" in methods["baselines"] and "mcmc" in methods["composers"]
     assert "exponential" in methods["weightings"] and methods["options"]["mcmc_steps"] == MCMC_STEPS
-    suites = {s["name"]: s for s in json.loads(_cli("list", "suites", "--json"))}
+    suites = {s["name"]: s for s in json.loads(cli("list", "suites", "--json"))}
     assert suites["ci"]["file"] == "suites/ci.yaml" and suites["ci"]["cells"] == 4 and suites["ci"]["error"] is None
 
 

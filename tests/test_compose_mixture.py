@@ -287,23 +287,15 @@ def test_skill_streams_must_share_the_mixture_prior():
 
 @pytest.mark.slow
 @pytest.mark.sim
-def test_msg_policy_of_trained_mixture_streams(pick_demos, demo_cache):
-    # Tiny streams trained 200 steps with the mixture prior on three real PickCube demos; each
-    # composer predicts finite unit-quaternion chunks from a demo's start state, and the fused
-    # backend agrees with the reference to float32 rounding (1e-5), as on pose-prior streams.
+def test_msg_policy_of_trained_mixture_streams(pick_demos, trained_streams):
+    # Tiny streams trained 200 steps with the mixture prior on three real PickCube demos (the
+    # session's MLP_MIXTURE set, tests/streams.py); each composer predicts finite unit-quaternion
+    # chunks from a demo's start state, and the fused backend agrees with the reference to
+    # float32 rounding (1e-5), as on pose-prior streams.
     from msgbench.compose.policy import MSGPolicy
-    from msgbench.policy.baselines import msg_streams
-    from msgbench.policy.network import NetConfig
-    from msgbench.policy.priors import PriorConfig
-    from msgbench.policy.store import get_stream
-    from msgbench.policy.stream import StreamConfig
-    from msgbench.policy.train import TrainConfig
-    from msgbench.tasks.registry import get_task
+    from tests.streams import MLP_MIXTURE
 
-    cfg = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), logvar_dims=2, prior=PriorConfig("mixture"))
-    train = TrainConfig(steps=200, batch=64)
-    skills = [[get_stream(pick_demos, c, cfg, train, root=demo_cache)[0] for c in skill]
-              for skill in msg_streams(get_task("PickCube"))]
+    skills = trained_streams(MLP_MIXTURE).skills()
     assert all(s.mixture is not None and len(s.mixture.frames) >= 2 for skill in skills for s in skill)
     demo = pick_demos.demos[0]
     ee = torch.as_tensor(demo.ee_pose[:1], dtype=D)

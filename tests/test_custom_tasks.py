@@ -9,8 +9,6 @@ from msgbench.tasks.env import make_env, read_frames, read_objects
 from msgbench.tasks.motion import Motion
 from msgbench.tasks.registry import get_task
 
-pytestmark = [pytest.mark.slow, pytest.mark.sim]
-
 ARTICULATED = ("OpenDrawer", "TurnTap")
 # name -> (articulation attribute, push: joint force N or torque N m, held for PUSH_STEPS steps)
 ART = {"OpenDrawer": ("cabinet", 5.0), "TurnTap": ("tap", 0.5)}
@@ -34,6 +32,8 @@ def qpos(env) -> float:
     return float(env.unwrapped.joint_qpos[0])
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_makes_resets_steps_and_reads_its_frames(art_env):
     spec, env = art_env
     obs, info = env.reset(seed=0)
@@ -48,6 +48,8 @@ def test_makes_resets_steps_and_reads_its_frames(art_env):
     assert 0.05 < float(frames["handle"][0, 2]) < 0.3
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_joint_holds_without_contact_and_a_push_moves_it_a_bounded_amount(art_env):
     spec, env = art_env
     env.reset(seed=0)
@@ -71,6 +73,8 @@ def test_joint_holds_without_contact_and_a_push_moves_it_a_bounded_amount(art_en
     assert abs(qpos(env) - q2) < 0.1 * pushed  # damping and friction stop it
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_randomisation_varies_the_pose_within_the_configured_area(art_env):
     spec, env = art_env
     u = env.unwrapped
@@ -88,6 +92,8 @@ def test_randomisation_varies_the_pose_within_the_configured_area(art_env):
     assert torch.allclose(poses[:, 2], torch.zeros(5, dtype=torch.float64), atol=1e-6)  # on the table
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_randomisation_area_is_an_env_kwarg():
     spec = get_task("OpenDrawer")
     env = make_env(spec, spawn_center=(0.25, 0.02), spawn_half_size=0.0, yaw_range=0.0)
@@ -100,6 +106,8 @@ def test_randomisation_area_is_an_env_kwarg():
     assert torch.allclose(pose, expected, atol=1e-6)
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 @pytest.mark.parametrize("name", ("OpenDrawer", "TurnTap", "StackPyramid"))
 def test_expert_solves_fixed_seeds(name):
     spec = get_task(name)

@@ -171,20 +171,26 @@ def _image(spec, variation, seed=3):
         env.close()
 
 
+@pytest.fixture(scope="module")
+def default_image():
+    """The default StackCube scene, rendered once for the scene-option tests."""
+    return _image(get_task("StackCube"), None)
+
+
 @pytest.mark.parametrize("option", [{"textured": True}, {"instance": 1}, {"textured": True, "instance": 2},
                                     {"clutter": 4}, {"environment": 1}])
-def test_each_scene_option_changes_the_rendered_scene(option):
+def test_each_scene_option_changes_the_rendered_scene(option, default_image):
     spec = get_task("StackCube")
-    base, varied = _image(spec, None), _image(spec, option)
+    base, varied = default_image, _image(spec, option)
     changed = (np.abs(varied - base).max(-1) > 30).mean()
     assert changed > 0.002, (option, changed)  # > 0.2% of the pixels changed clearly
     if not option.get("environment"):  # only the objects change: most of the image stays
         assert changed < 0.5
 
 
-def test_default_scene_is_unchanged_by_the_new_options():
+def test_default_scene_is_unchanged_by_the_new_options(default_image):
     spec = get_task("StackCube")
-    assert np.array_equal(_image(spec, None), _image(spec, {"textured": False, "instance": 0, "clutter": 0,
+    assert np.array_equal(default_image, _image(spec, {"textured": False, "instance": 0, "clutter": 0,
                                                             "environment": 0}))
 
 

@@ -233,9 +233,11 @@ TINY = StreamConfig(horizon=4, net=NetConfig(kind="mlp", hidden=128, layers=3),
 
 @pytest.mark.slow
 def test_trained_stream_matches_a_known_gaussian():
+    # 1000 steps: every statistic below is as close to its target as after 3000 (std within
+    # 15% of the target's, the mean rotation 0.007 rad off)
     torch.set_num_threads(1)
     samples, m, s, q_mean = synthetic_samples()
-    model = train_stream(samples, TINY, TrainConfig(steps=3000, batch=256, lr=3e-3, ema=0.95),
+    model = train_stream(samples, TINY, TrainConfig(steps=1000, batch=256, lr=3e-3, ema=0.95),
                          frame="f", skill=0, task="toy")
     n = 2000
     obs = samples.obs[:1].expand(n, 7)

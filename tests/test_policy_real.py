@@ -1,4 +1,8 @@
-"""Streams trained on real PickCube demos: they reproduce the demos and drive the rollout loop."""
+"""Streams trained on real PickCube demos: they reproduce the demos and drive the rollout loop.
+
+The streams are the object-frame streams of the session's UNET set (tests/streams.py): the
+default network, trained on three demos.
+"""
 
 import pytest
 import torch
@@ -8,39 +12,39 @@ from msgbench.policy.baselines import baseline_streams
 from msgbench.policy.chunk_error import chunk_errors
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream
-from msgbench.policy.stream import StreamConfig
-from msgbench.policy.train import TrainConfig, build_stream, flow_loss
+from msgbench.policy.train import build_stream, flow_loss
 from msgbench.tasks.env import make_env
-from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, RolloutConfig, run_episode
+from tests.streams import UNET
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
-TRAIN = TrainConfig(steps=500, batch=128)
 
 
 @pytest.fixture(scope="module")
-def five_demos(demo_cache):
-    return get_demos(get_task("PickCube"), 5, 0, root=demo_cache)
+def unet(trained_streams):
+    return trained_streams(UNET)
 
 
 @pytest.fixture(scope="module")
-def object_streams(five_demos, demo_cache):
-    torch.set_num_threads(1)
-    spec = get_task("PickCube")
-    return [get_stream(five_demos, c, StreamConfig(), TRAIN, root=demo_cache)[0]
-            for c in baseline_streams(spec, "object_frame")]
+def demos(unet):
+    return unet.demos
 
 
-def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(five_demos, object_streams):
+@pytest.fixture(scope="module")
+def object_streams(unet):
+    return unet.streams(baseline_streams(get_task("PickCube"), "object_frame"))
+
+
+def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(demos, object_streams):
     model = object_streams[0]  # skill 0 (reach and grasp) in the cube frame
-    samples = stream_samples(five_demos.demos, 0, "cube", model.cfg.horizon)
+    samples = stream_samples(demos.demos, 0, "cube", model.cfg.horizon)
     untrained = build_stream(samples, model.cfg, frame="cube", skill=0, task="PickCube")
     assert flow_loss(model, samples) < 0.5 * flow_loss(untrained, samples)
     z1, heads = model.sample(samples.obs, samples.gripper_now, steps=10,
                              generator=torch.Generator().manual_seed(0))
     _, grip = model.to_local_poses(z1)
-    err, err_untrained = (chunk_errors(m, five_demos.demos, 0, steps=10) for m in (model, untrained))
+    err, err_untrained = (chunk_errors(m, demos.demos, 0, steps=10) for m in (model, untrained))
     assert len(err) == len(samples) and 0 <= float(err.progress.min()) <= float(err.progress.max()) <= 1
     assert float(err.pos.mean()) < 0.02, float(err.pos.mean())  # metres, at the training states
     assert float(err_untrained.pos.mean()) > 3 * float(err.pos.mean())
@@ -49,10 +53,10 @@ def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(five_demos, ob
     assert float((heads.progress - samples.progress).abs().mean()) < 0.15
 
 
-def test_streams_are_cached_by_content_key(five_demos, object_streams, demo_cache):
+def test_streams_are_cached_by_content_key(demos, object_streams, demo_cache):
     spec = get_task("PickCube")
     choice = baseline_streams(spec, "object_frame")[0]
-    again, cached = get_stream(five_demos, choice, StreamConfig(), TRAIN, root=demo_cache)
+    again, cached = get_stream(demos, choice, UNET.cfg, UNET.train, root=demo_cache)
     assert cached
     obs = torch.tensor([[0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     a = again.sample(obs, torch.ones(1, dtype=torch.float64), steps=2, generator=torch.Generator().manual_seed(1))

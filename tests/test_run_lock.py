@@ -1,5 +1,7 @@
 """One writer per results folder: a second `msgbench run` into a held folder exits 2 naming
-the holder, a killed holder blocks nothing, and readers (status, report) never need the lock."""
+the holder, a killed holder blocks nothing, and readers (status, report) never need the lock.
+The holder is always another process; `msgbench run` is one too, status and report run in
+this process (tests/conftest.py's ``msgbench_cli``)."""
 
 import json
 import os
@@ -100,15 +102,15 @@ def test_a_second_msgbench_run_into_a_held_folder_exits_2_at_once(held, tmp_path
     assert sorted(p.name for p in held["folder"].iterdir()) == [LOCK_NAME]  # nothing written, nothing logged
 
 
-def test_status_and_report_read_a_held_folder(held, tmp_path):
-    status = subprocess.run([*MSGBENCH, "status", "suites/ci.yaml", "--results", str(held["results"])], cwd=REPO,
-                            env=_env(tmp_path / "cache"), capture_output=True, text=True, timeout=120)
-    assert status.returncode == 0, status.stderr
+def test_status_and_report_read_a_held_folder(held, tmp_path, msgbench_cli):
+    # status and report in this process; the holder is another process
+    env = {"MSGBENCH_CACHE": str(tmp_path / "cache")}
+    status = msgbench_cli("status", "suites/ci.yaml", "--results", held["results"], env=env)
+    assert status.exit_code == 0, status.output
     assert f"running now: pid {held['proc'].pid} on {socket.gethostname()}" in status.stdout
-    report = subprocess.run([*MSGBENCH, "report", "suites/ci.yaml", "--results", str(held["results"]),
-                             "--out", str(tmp_path / "reports")], cwd=REPO, env=_env(tmp_path / "cache"),
-                            capture_output=True, text=True, timeout=300)
-    assert report.returncode == 0, report.stderr
+    report = msgbench_cli("report", "suites/ci.yaml", "--results", held["results"], "--out", tmp_path / "reports",
+                          env=env)
+    assert report.exit_code == 0, report.output
     assert (tmp_path / "reports" / "ci.md").is_file()
     assert holder(held["folder"])["pid"] == held["proc"].pid  # still the holder's
 

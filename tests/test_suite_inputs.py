@@ -1,6 +1,7 @@
-"""Hostile and mistaken suite files, through the real `msgbench validate`: YAML bounds
-(alias bombs, deep nesting, alias loops), strict integers, floats and booleans, and grid
-errors that name the axis."""
+"""Hostile and mistaken suite files, through `msgbench validate`: YAML bounds (alias bombs,
+deep nesting, alias loops), strict integers, floats and booleans, and grid errors that name
+the axis. The command runs in this process (tests/conftest.py's ``msgbench_cli``), but for the
+alias bomb, a real `python -m msgbench validate` that must end at once and not hang."""
 
 import json
 import subprocess
@@ -24,7 +25,7 @@ demos: [5]
 GOOD = HEAD + "methods:\n  - object_frame\n"
 
 
-def validate(path: Path, timeout: float = 60) -> tuple[subprocess.CompletedProcess, float]:
+def validate_process(path: Path, timeout: float = 60) -> tuple[subprocess.CompletedProcess, float]:
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "msgbench", "validate", str(path)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
@@ -37,14 +38,14 @@ def write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-def _refused(tmp_path: Path, text: str, expected: list[str]) -> str:
+def _refused(cli, tmp_path: Path, text: str, expected: list[str]) -> str:
     path = write(tmp_path, text)
-    proc, _ = validate(path)
-    assert proc.returncode == 2, proc.stdout + proc.stderr
-    assert "Traceback" not in proc.stderr and str(path) in proc.stderr
+    result = cli("validate", path)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.stderr and str(path) in result.stderr
     for part in expected:
-        assert part in proc.stderr, f"{part!r} not in {proc.stderr!r}"
-    return proc.stderr
+        assert part in result.stderr, f"{part!r} not in {result.stderr!r}"
+    return result.stderr
 
 
 def billion_laughs(levels: int = 9) -> str:
@@ -59,7 +60,7 @@ def billion_laughs(levels: int = 9) -> str:
 def test_an_alias_bomb_exits_2_at_once_naming_the_file(tmp_path):
     path = write(tmp_path, billion_laughs())
     assert path.stat().st_size < 1000  # 9^9 values when expanded
-    proc, seconds = validate(path, timeout=30)
+    proc, seconds = validate_process(path, timeout=30)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert str(path) in proc.stderr and "Traceback" not in proc.stderr
     assert f"expands to more than {MAX_NODES} values" in proc.stderr and "alias" in proc.stderr
@@ -73,8 +74,8 @@ def test_an_alias_bomb_exits_2_at_once_naming_the_file(tmp_path):
     ("an alias inside itself", "name: t\nx: &a [1, *a]\n", [":2: x[1]:", "used inside the value it names"]),
     ("a key that is a list", "name: t\n? [a, b]\n: 1\n", [":2:", "a key that is a list or a mapping"]),
 ])
-def test_trees_over_the_bounds_exit_2(tmp_path, case, text, expected):
-    _refused(tmp_path, text, expected)
+def test_trees_over_the_bounds_exit_2(msgbench_cli, tmp_path, case, text, expected):
+    _refused(msgbench_cli, tmp_path, text, expected)
 
 
 def _size(node, depth=0):
@@ -84,16 +85,15 @@ def _size(node, depth=0):
     return 1 + sum(n for n, _ in sizes), max([depth, *(d for _, d in sizes)])
 
 
-def test_the_bounds_leave_every_shipped_suite_far_inside():
+def test_the_bounds_leave_every_shipped_suite_far_inside(msgbench_cli):
     files = sorted((REPO / "suites").glob("*.yaml"))
     assert files
     for f in files:
         nodes, depth = _size(yaml.compose(f.read_text()))
         assert nodes * 100 < MAX_NODES and depth * 4 < MAX_DEPTH, (f, nodes, depth)
-    proc = subprocess.run([sys.executable, "-m", "msgbench", "list", "suites", "--json"], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    rows = json.loads(proc.stdout)
+    result = msgbench_cli("list", "suites", "--json")
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)
     assert len(rows) == len(files) and [r["error"] for r in rows] == [None] * len(files)
 
 
@@ -119,16 +119,16 @@ STRICT = {
 
 
 @pytest.mark.parametrize("case", list(STRICT))
-def test_bools_numbers_and_text_are_not_converted(tmp_path, case):
+def test_bools_numbers_and_text_are_not_converted(msgbench_cli, tmp_path, case):
     text, expected = STRICT[case]
-    _refused(tmp_path, text, expected)
+    _refused(msgbench_cli, tmp_path, text, expected)
 
 
-def test_an_integer_or_exponent_where_a_float_is_wanted_is_a_float(tmp_path):
+def test_an_integer_or_exponent_where_a_float_is_wanted_is_a_float(msgbench_cli, tmp_path):
     path = write(tmp_path, HEAD + "methods:\n  - {composer: mcmc, weighting: linear, eta: 1}\n"
                  "train: {lr: 1e-4, epochs: 2}\nperception: {min_confidence: 1}\n")
-    proc, _ = validate(path)
-    assert proc.returncode == 0, proc.stderr
+    result = msgbench_cli("validate", path)
+    assert result.exit_code == 0, result.output
     s = load_suite(path)
     assert (s.train.lr, s.train.epochs, s.methods[0].eta, s.perception.min_confidence) == (1e-4, 2.0, 1.0, 1.0)
     assert all(isinstance(v, float) for v in (s.train.lr, s.train.epochs, s.methods[0].eta))
@@ -158,20 +158,20 @@ GRIDS = {
 
 
 @pytest.mark.parametrize("case", list(GRIDS))
-def test_grid_errors_name_the_axis_and_the_problem(tmp_path, case):
+def test_grid_errors_name_the_axis_and_the_problem(msgbench_cli, tmp_path, case):
     entries, expected = GRIDS[case]
-    out = _refused(tmp_path, HEAD + "methods:\n" + entries, expected)
+    out = _refused(msgbench_cli, tmp_path, HEAD + "methods:\n" + entries, expected)
     assert "Extra inputs" not in out and "grid.grid" not in out
 
 
-def test_every_bad_grid_is_reported_at_once(tmp_path):
-    out = _refused(tmp_path, HEAD + "methods:\n  - {composer: flow, grid: {weighting: []}}\n"
+def test_every_bad_grid_is_reported_at_once(msgbench_cli, tmp_path):
+    out = _refused(msgbench_cli, tmp_path, HEAD + "methods:\n  - {composer: flow, grid: {weighting: []}}\n"
                    "  - {composer: flow, grid: {weighting: linear}}\n",
                    [":5: methods[0].grid.weighting", ":6: methods[1].grid.weighting"])
     assert len(out.strip().splitlines()) == 2
 
 
-def test_an_unknown_option_outside_a_grid_names_the_allowed_ones(tmp_path):
-    _refused(tmp_path, HEAD + "methods:\n  - {composer: flow, weighting: linear, particels: 3}\n",
+def test_an_unknown_option_outside_a_grid_names_the_allowed_ones(msgbench_cli, tmp_path):
+    _refused(msgbench_cli, tmp_path, HEAD + "methods:\n  - {composer: flow, weighting: linear, particels: 3}\n",
              [":5: methods[0].particels: unknown option 'particels' (did you mean particles?)",
               "the options here are: name, baseline, composer, weighting,"])

@@ -7,7 +7,6 @@ from msgbench.tasks.env import make_env, read_frames, read_objects
 from msgbench.tasks.motion import Motion
 from msgbench.tasks.registry import UnknownTaskError, all_tasks, get_task
 
-pytestmark = [pytest.mark.slow, pytest.mark.sim]
 TASKS = list(all_tasks())
 EXPECTED = {"PushCube", "PullCube", "PickCube", "LiftPegUpright", "StackCube",
             "PegInsertionSide", "PlugCharger", "PlaceSphere"}
@@ -24,6 +23,8 @@ def test_unknown_task_lists_the_known_ones():
     assert get_task("PickCube-v1").name == "PickCube"
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 @pytest.mark.parametrize("name", TASKS)
 def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
     spec = get_task(name)
@@ -46,6 +47,8 @@ def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
     assert moved > 1e-3  # a different seed places something elsewhere
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 @pytest.mark.parametrize("name", TASKS)
 def test_expert_solves_fixed_seeds_and_labels_every_skill(name):
     spec = get_task(name)

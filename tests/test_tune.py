@@ -1,6 +1,5 @@
 """benchmarks/tune.py tunes on validation seeds only, and groups a grid by what it tunes."""
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,11 +15,23 @@ def _tune_module():
     return load_benchmark("tune")
 
 
-def test_tune_refuses_the_evaluation_seeds():
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tune.py"), str(ROOT / "suites" / "smoke.yaml")],
-                         capture_output=True, text=True, cwd=ROOT)
-    assert out.returncode != 0
-    assert "smoke.yaml: eval.split is 'test'" in out.stderr and "validation seeds only" in out.stderr
+def test_tune_refuses_the_evaluation_seeds(monkeypatch, capsys):
+    # the script's main() in this process; should it not refuse, it stops where it would run the suite
+    tune = _tune_module()
+
+    def run_plan(*args, **kwargs):
+        raise AssertionError("tune.py went on to run a suite on the evaluation seeds")
+
+    monkeypatch.setattr(tune, "run_plan", run_plan)
+    monkeypatch.setattr(sys, "argv", [str(ROOT / "benchmarks" / "tune.py"), str(ROOT / "suites" / "smoke.yaml")])
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(SystemExit) as e:
+        tune.main()
+    status, stderr = e.value.code, capsys.readouterr().err
+    if isinstance(status, str):  # sys.exit(message): Python prints the message to stderr and exits 1
+        status, stderr = 1, stderr + status + "\n"
+    assert status not in (0, None)
+    assert "smoke.yaml: eval.split is 'test'" in stderr and "validation seeds only" in stderr
 
 
 def test_the_tuning_grid_groups_by_the_options_it_tunes():

@@ -8,8 +8,6 @@ from msgbench.tasks.motion import Motion
 from msgbench.tasks.registry import all_tasks, get_task
 from msgbench.tasks.variation import Variation
 
-pytestmark = [pytest.mark.slow, pytest.mark.sim]
-
 
 def _positions(spec, variation, seeds=range(5)):
     env = make_env(spec, variation=variation)
@@ -27,6 +25,8 @@ def test_every_task_offers_the_spawn_scale():
     assert all(spec.spawn_groups for spec in all_tasks().values())
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 @pytest.mark.parametrize("name", ["PushCube", "StackCube", "OpenDrawer"])
 def test_spawn_scale_scales_offsets_and_keeps_groups_rigid(name):
     spec = get_task(name)
@@ -41,6 +41,8 @@ def test_spawn_scale_scales_offsets_and_keeps_groups_rigid(name):
                 assert torch.allclose(w[other] - w[anchor], b[other] - b[anchor], atol=1e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_object_scale_builds_bigger_cubes_that_the_expert_still_picks():
     spec = get_task("PickCube")
     env = make_env(spec, variation={"object_scale": 1.25})
@@ -55,6 +57,8 @@ def test_object_scale_builds_bigger_cubes_that_the_expert_still_picks():
         env.close()
 
 
+@pytest.mark.slow
+@pytest.mark.sim
 def test_bad_variation_options_are_rejected():
     with pytest.raises(ValueError, match="unknown variation options"):
         Variation.from_options({"spawn": 2})

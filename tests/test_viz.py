@@ -19,31 +19,24 @@ ARM = (0.9, 0.92, 0.93)  # the Panda's links: the base colour of their largest v
 
 
 @pytest.fixture(scope="module")
-def recorded(pick_demos, demo_cache, tmp_path_factory):
+def recorded(pick_demos, trained_streams, tmp_path_factory):
     """Real episodes of one trained stream set: flow + particle_2d and flow + logvar_2d
     recorded into one cell folder, an object-frame single-stream policy recorded apart, and
-    a short episode with the default (non-recording) config. Streams: tiny MLPs, 200 steps
-    on 3 demos."""
+    a short episode with the default (non-recording) config. Streams: the session's MLP set
+    (tests/streams.py), tiny MLPs, 200 steps on 3 demos."""
     from msgbench.compose.config import ComposeConfig
     from msgbench.compose.policy import MSGPolicy
     from msgbench.policy.baselines import msg_streams
-    from msgbench.policy.network import NetConfig
     from msgbench.policy.single import SingleStreamPolicy
-    from msgbench.policy.store import get_stream, stream_path
-    from msgbench.policy.stream import StreamConfig
-    from msgbench.policy.train import TrainConfig
     from msgbench.tasks.env import make_env
     from msgbench.tasks.registry import get_task
     from msgbench.tasks.rollout import RolloutConfig, run_episode
     from msgbench.viz.record import record_episode
+    from tests.streams import MLP
 
-    torch.set_num_threads(1)
     spec = get_task("PickCube")
-    cfg = StreamConfig(net=NetConfig(kind="mlp", hidden=64, layers=2), logvar_dims=2)
-    train = TrainConfig(steps=200, batch=64)
-    choices = [c for skill in msg_streams(spec) for c in skill]
-    models = {c: get_stream(pick_demos, c, cfg, train, root=demo_cache)[0] for c in choices}
-    skills = [[models[c] for c in skill] for skill in msg_streams(spec)]
+    trained = trained_streams(MLP)
+    skills = trained.skills()
     starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in pick_demos.demos])
     cell = tmp_path_factory.mktemp("cell")
     rollout = RolloutConfig(stop_on_success=True, max_steps=MAX_STEPS, skill_timeouts=[SWITCH_AT, MAX_STEPS],
@@ -79,7 +72,7 @@ def recorded(pick_demos, demo_cache, tmp_path_factory):
                                      stream_labels=[["cube"], ["goal"]])
     finally:
         env.close()
-    checkpoints = [stream_path(pick_demos, c, cfg, train, root=demo_cache) for c in choices]
+    checkpoints = [trained.path(c) for skill in msg_streams(spec) for c in skill]
     return {"spec": spec, "cell": cell, "episodes": out, "start_cube": start_cube, "plain": plain,
             "single": single_path, "checkpoints": checkpoints, "camera": (camera, camera_path)}
 
