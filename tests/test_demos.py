@@ -36,19 +36,22 @@ def test_files_are_maniskill_trajectories(pick_demos):
     assert set(d.objects) == {"cube", "goal_site"} and set(d.frames) == {"cube", "goal"}
 
 
-def test_replaying_actions_from_the_seed_reproduces_success(pick_demos):
-    spec = get_task("PickCube")
-    env = make_env(spec)
-    try:
-        for d in pick_demos.demos:
-            env.reset(seed=d.seed)
-            success = False
-            for a in d.actions:
-                *_, info = env.step(torch.as_tensor(a)[None])
-                success = bool(info["success"].item())
-            assert success
-    finally:
-        env.close()
+@pytest.fixture(scope="module")
+def env():
+    """One PickCube env for the module's episodes (each reset from its seed)."""
+    env = make_env(get_task("PickCube"))
+    yield env
+    env.close()
+
+
+def test_replaying_actions_from_the_seed_reproduces_success(pick_demos, env):
+    for d in pick_demos.demos:
+        env.reset(seed=d.seed)
+        success = False
+        for a in d.actions:
+            *_, info = env.step(torch.as_tensor(a)[None])
+            success = bool(info["success"].item())
+        assert success
 
 
 def test_same_key_reuses_identical_demos(pick_demos, demo_cache):
@@ -153,32 +156,23 @@ def test_local_dataset_inverts_to_world(pick_demos):
     assert not torch.allclose(every.frame, samples.frame)  # the grasped cube moves
 
 
-def test_rollout_with_replay_policy_succeeds(pick_demos):
+def test_rollout_with_replay_policy_succeeds(pick_demos, env):
     spec = get_task("PickCube")
-    env = make_env(spec)
-    try:
-        for d in pick_demos.demos:
-            ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed, RolloutConfig(stop_on_success=True))
-            assert ep.success, f"seed {d.seed}"
-            assert ep.trajectory.shape == (ep.steps + 1, 7)
-            assert ep.skill.max() == 1 and ep.skill_timeouts == []
-            assert ep.calls[0] == 0 and ep.calls[1] == 8
-    finally:
-        env.close()
+    for d in pick_demos.demos:
+        ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed, RolloutConfig(stop_on_success=True))
+        assert ep.success, f"seed {d.seed}"
+        assert ep.trajectory.shape == (ep.steps + 1, 7)
+        assert ep.skill.max() == 1 and ep.skill_timeouts == []
+        assert ep.calls[0] == 0 and ep.calls[1] == 8
 
 
-def test_skill_timeout_fires_and_is_recorded(pick_demos):
+def test_skill_timeout_fires_and_is_recorded(pick_demos, env):
     spec = get_task("PickCube")
-    env = make_env(spec)
-    try:
-        d = pick_demos.demos[0]
-        ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed,
-                         RolloutConfig(stop_on_success=True, skill_timeouts=[8, 100], switch_threshold=2.0,
-                                       max_steps=40))
-        assert ep.skill_timeouts[0] == 0
-        assert int(ep.skill[8]) == 1  # moved on after 8 steps
-    finally:
-        env.close()
+    d = pick_demos.demos[0]
+    ep = run_episode(spec, env, DemoReplayPolicy(d), d.seed,
+                     RolloutConfig(stop_on_success=True, skill_timeouts=[8, 100], switch_threshold=2.0, max_steps=40))
+    assert ep.skill_timeouts[0] == 0
+    assert int(ep.skill[8]) == 1  # moved on after 8 steps
 
 
 def test_train_refuses_a_damaged_cached_checkpoint(pick_demos, demo_cache, monkeypatch):

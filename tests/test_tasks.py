@@ -23,24 +23,28 @@ def test_unknown_task_lists_the_known_ones():
     assert get_task("PickCube-v1").name == "PickCube"
 
 
+@pytest.fixture(scope="module", params=TASKS)
+def task_env(request):
+    """Each task's env, made once for both of its tests (each resets it from its seeds)."""
+    spec = get_task(request.param)
+    env = make_env(spec)
+    yield spec, env
+    env.close()
+
+
 @pytest.mark.slow
 @pytest.mark.sim
-@pytest.mark.parametrize("name", TASKS)
-def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
-    spec = get_task(name)
-    env = make_env(spec)
-    try:
-        env.reset(seed=3)
-        first = read_objects(spec, env)
-        frames = read_frames(spec, env)
-        assert set(frames) >= {f for s in spec.skills for f in s.stream_frames}
-        env.step(torch.as_tensor(env.action_space.sample()))
-        env.reset(seed=3)
-        again = read_objects(spec, env)
-        env.reset(seed=4)
-        other = read_objects(spec, env)
-    finally:
-        env.close()
+def test_task_makes_resets_steps_and_seeds_are_deterministic(task_env):
+    spec, env = task_env
+    env.reset(seed=3)
+    first = read_objects(spec, env)
+    frames = read_frames(spec, env)
+    assert set(frames) >= {f for s in spec.skills for f in s.stream_frames}
+    env.step(torch.as_tensor(env.action_space.sample()))
+    env.reset(seed=3)
+    again = read_objects(spec, env)
+    env.reset(seed=4)
+    other = read_objects(spec, env)
     for obj in spec.objects:
         assert torch.allclose(first[obj], again[obj], atol=1e-6), obj
     moved = max(float((first[o] - other[o]).abs().max()) for o in spec.objects)
@@ -49,17 +53,12 @@ def test_task_makes_resets_steps_and_seeds_are_deterministic(name):
 
 @pytest.mark.slow
 @pytest.mark.sim
-@pytest.mark.parametrize("name", TASKS)
-def test_expert_solves_fixed_seeds_and_labels_every_skill(name):
-    spec = get_task(name)
-    env = make_env(spec)
-    try:
-        for seed in EXPERT_SEEDS:
-            env.reset(seed=seed)
-            assert not bool(env.unwrapped.evaluate()["success"].any()), "success already at reset"
-            m = Motion(env, max_steps=spec.max_episode_steps)
-            spec.expert(m)
-            assert m.success, f"{name} expert failed seed {seed}"
-            assert sorted(set(m.skill_ids)) == list(range(spec.n_skills))
-    finally:
-        env.close()
+def test_expert_solves_fixed_seeds_and_labels_every_skill(task_env):
+    spec, env = task_env
+    for seed in EXPERT_SEEDS:
+        env.reset(seed=seed)
+        assert not bool(env.unwrapped.evaluate()["success"].any()), "success already at reset"
+        m = Motion(env, max_steps=spec.max_episode_steps)
+        spec.expert(m)
+        assert m.success, f"{spec.name} expert failed seed {seed}"
+        assert sorted(set(m.skill_ids)) == list(range(spec.n_skills))
