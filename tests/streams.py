@@ -25,12 +25,15 @@ class StreamSet:
     n_demos: int = 3
 
 
-# The default network (UNet 64-128) at 300 steps: test_batched_eval's episodes alone and in
-# batches run on it (the convolutions are what depends on the batch), and test_policy_real
-# checks that a trained stream reproduces its demos: at 300 steps the mean position error at the training
+# The default network (UNet 64-128) at 300 steps, for test_policy_real's checks that a
+# trained stream reproduces its demos: at 300 steps the mean position error at the training
 # states is 1.2 cm (2 cm allowed) and 8x that of an untrained stream (3x asked); at 150
 # steps it is 4.6 cm and 2x.
 UNET = StreamSet(StreamConfig(), TrainConfig(steps=300, batch=64))
+
+# The smallest UNet the suites use (32-64, as suites/ci.yaml), 100 steps: test_batched_eval's
+# episodes alone and in batches run on it (its convolutions are what depends on the batch).
+SMALL_UNET = StreamSet(StreamConfig(net=NetConfig(down_dims=(32, 64))), TrainConfig(steps=100, batch=64))
 
 # Tiny MLPs, 200 steps: streams that only need to be real trained streams (test_viz's
 # traces and viewers).

@@ -1,6 +1,6 @@
 """Batched evaluation: an episode's result does not depend on its batch or its neighbours.
 
-Real PickCube demos, real trained streams of the default UNet (the session's UNET set,
+Real PickCube demos, real trained UNet streams (the session's SMALL_UNET set,
 tests/streams.py: the convolutions whose kernels depend on the batch), real ManiSkill
 envs: the same 4 seeds as one batch of 4 and as 4 batches of 1 give the same successes,
 steps and executed actions.
@@ -18,7 +18,7 @@ from msgbench.run.stages import EVAL_DTYPE
 from msgbench.tasks.env import make_env, make_envs, read_frames
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import VAL_SEED_START, RolloutConfig, run_episodes
-from tests.streams import UNET
+from tests.streams import SMALL_UNET
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 SEEDS = [VAL_SEED_START + i for i in range(4)]
@@ -28,7 +28,7 @@ ACTION_TOL = 1e-5
 
 @pytest.fixture(scope="module")
 def skills(trained_streams):
-    return [[s.to(EVAL_DTYPE) for s in skill] for skill in trained_streams(UNET).skills()]
+    return [[s.to(EVAL_DTYPE) for s in skill] for skill in trained_streams(SMALL_UNET).skills()]
 
 
 @pytest.fixture(scope="module")
