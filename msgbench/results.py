@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from msgbench.checksum import ChecksumError, verify_folder
+from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
 
 if TYPE_CHECKING:  # annotations only: reading results needs no plan code
     from msgbench.suite.plan import Plan
@@ -108,7 +109,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
     for cell in plan.cells if plan else []:
         if cell.key not in seen:
             rows.append(dict(cell.describe(), status=MISSING))
-    cols = ["task", "demos", "seed", "method", "variation", "frame_source", "kind", "composer", "weighting",
+    cols = ["task", "level", "demos", "seed", "method", "variation", "frame_source", "kind", "composer", "weighting",
             "particles", "status",
             "episodes", "successes", "success", "ci95", "successes_at_end", "success_at_end", "mean_steps",
             "eval_seconds", "key", "error",
@@ -118,6 +119,7 @@ def collect_table(suite_dir: Path, plan: Plan | None = None, verify: bool = True
         if c not in df:
             df[c] = None
     df["variation"] = df["variation"].fillna("default")  # cells written before variations existed
+    df["level"] = df["level"].fillna(DEFAULT_LEVEL)  # ... and before task levels
     if "frames" in df:  # cells described before frame_source had its name
         df["frame_source"] = df["frame_source"].fillna(df.pop("frames"))
     df["frame_source"] = df["frame_source"].fillna("sim")

@@ -1,4 +1,4 @@
-"""Variation knobs: the spawn-area scale and the object size, in real envs."""
+"""Variation knobs: the spawn-area scale, the yaw range and the object size, in real envs."""
 
 import pytest
 import torch
@@ -62,3 +62,50 @@ def test_bad_variation_options_are_rejected():
         Variation(spawn_scale=0)
     with pytest.raises(ValueError, match="no procedural object size"):
         make_env(get_task("PushCube"), variation={"object_scale": 2.0})
+
+
+
+def _wrapped(angle: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
+
+
+def _pose(pose) -> torch.Tensor:
+    """(1, 7) float64 of a ManiSkill Pose."""
+    return torch.cat([pose.p, pose.q], -1).double()
+
+
+def test_yaw_scale_turns_a_group_rigidly_about_its_anchor_and_refreshes_the_goal():
+    """One PlugCharger env, reset bare and through the wrappers: the receptacle (the anchor)
+    stays put and its yaw offset from pi doubles; the charger swings with it, its distance
+    and its pose relative to the receptacle kept; the plugged-in goal follows the receptacle."""
+    import math
+
+    import msgbench.geometry as g
+    from msgbench.tasks.variation import SpawnScale, YawScale, yaw_of
+
+    spec = get_task("PlugCharger")
+    env = make_env(spec)
+    u, center = env.unwrapped, math.pi
+    turned = YawScale(env, (("receptacle", "charger"),), (center,), 2.0, spec.refresh)
+    spread = SpawnScale(env, spec.spawn_groups, spec.spawn_center, 2.0, spec.refresh)
+    flip = g.quat_exp(torch.tensor([[0.0, 0.0, math.pi]], dtype=torch.float64))  # goal = receptacle turned by pi
+    try:
+        for seed in range(3):
+            env.reset(seed=seed)
+            a, c = _pose(u.receptacle.pose), _pose(u.charger.pose)
+            turned.reset(seed=seed)
+            b, d, goal = _pose(u.receptacle.pose), _pose(u.charger.pose), _pose(u.goal_pose)
+            assert torch.allclose(b[:, :3], a[:, :3], atol=1e-5)  # the pivot stays
+            offset = _wrapped(yaw_of(a[:, 3:]) - center)
+            assert torch.allclose(_wrapped(yaw_of(b[:, 3:]) - center), 2 * offset, atol=1e-4)
+            before, after = c[:, :3] - a[:, :3], d[:, :3] - b[:, :3]
+            assert torch.allclose(after.norm(dim=-1), before.norm(dim=-1), atol=1e-5)  # distances kept
+            assert abs(float(after[0, 2] - before[0, 2])) < 1e-5  # turned about z
+            assert float((after - before).norm()) > 1e-3  # the charger did swing
+            assert torch.allclose(g.to_local(d, b), g.to_local(c, a), atol=1e-4)  # rigidly
+            assert torch.allclose(goal[:, :3], b[:, :3], atol=1e-5)
+            assert float(g.quat_angle(goal[:, 3:], g.quat_mul(b[:, 3:], flip))) < 1e-4
+            spread.reset(seed=seed)
+            assert torch.allclose(_pose(u.goal_pose)[:, :3], _pose(u.receptacle.pose)[:, :3], atol=1e-5)
+    finally:
+        env.close()

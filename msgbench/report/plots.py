@@ -7,6 +7,7 @@ from pathlib import Path
 import pandas as pd
 
 from msgbench.results import cell_dir
+from msgbench.tasks.levels import LEVEL_SEP
 from msgbench.tasks.registry import get_task
 from msgbench.viz.schedules import demo_targets_from_checkpoints, plot_weight_schedules
 from msgbench.viz.trace import find_traces
@@ -79,7 +80,7 @@ def weight_schedules(r, figdir: Path) -> list[Path]:
         traces: dict[str, list[Path]] = {}
         checkpoints: list[Path] = []
         for cell in r.plan.cells:
-            if cell.task.name != task or not cell.method.is_msg:
+            if cell.task.label != task or not cell.method.is_msg:
                 continue
             folder = cell_dir(r.suite_dir, cell.key) / "traces"
             found = find_traces(folder) if folder.is_dir() else []
@@ -91,7 +92,7 @@ def weight_schedules(r, figdir: Path) -> list[Path]:
                     checkpoints = paths
         if not traces:
             continue
-        names = [s.name for s in get_task(task).skills]
+        names = [s.name for s in get_task(task.partition(LEVEL_SEP)[0]).skills]
         targets = demo_targets_from_checkpoints(checkpoints, names) if checkpoints else None
         figs.append(plot_weight_schedules(figdir / f"weights_{task}.png", traces=traces, demo_targets=targets,
                                           title=f"{task}: stream weights vs progress"))

@@ -20,6 +20,8 @@ from msgbench.results import DONE, FAILED, cell_dir, collect_table
 from msgbench.stats import bootstrap_delta_ci, bootstrap_mean_ci, newcombe_interval, wilson_interval
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
+from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
+from msgbench.tasks.levels import LEVEL_SEP
 from msgbench.tasks.registry import get_task
 
 #: The two success conventions of ManiSkill: at any step (the headline, as in RLBench where
@@ -31,8 +33,10 @@ ABLATION_OPTIONS = ("prior", "sample_matching", "condition", "mcmc_steps", "step
 
 
 def multi_object(task: str) -> bool:
-    """The paper's split: a multi-object task has a skill that involves two objects."""
-    return any(len([f for f in s.stream_frames if f != EE_FRAME]) >= 2 for s in get_task(task).skills)
+    """The paper's split: a multi-object task has a skill that involves two objects.
+    ``task``: a task's name or its table label (``PickCube@wide``)."""
+    skills = get_task(task.partition(LEVEL_SEP)[0]).skills
+    return any(len([f for f in s.stream_frames if f != EE_FRAME]) >= 2 for s in skills)
 
 
 @dataclasses.dataclass
@@ -66,6 +70,9 @@ class Results:
     def __init__(self, plan: Plan, suite_dir: Path):
         self.plan, self.suite_dir = plan, Path(suite_dir)
         self.table = collect_table(suite_dir, plan)  # every cell verified: ChecksumError names a damaged file
+        # a task at a level is its own column: its label, PickCube@wide (the default level: the name)
+        leveled = self.table["level"] != DEFAULT_LEVEL
+        self.table.loc[leveled, "task"] = self.table.loc[leveled, "task"] + LEVEL_SEP + self.table.loc[leveled, "level"]
         self.methods = {c.method.label(): c.method for c in plan.cells}
         self.episodes: dict[str, np.ndarray] = {}
         self.at_end: dict[str, np.ndarray] = {}  # cells whose episodes ran to their budget
@@ -84,9 +91,9 @@ class Results:
 
     @property
     def tasks(self) -> list[str]:
-        """In the suite's order."""
+        """Their labels (the name, with ``@level`` for a task at a level), in the suite's order."""
         present = set(self.table["task"])
-        return [t.name for t in self.plan.suite.tasks if t.name in present]
+        return [t.label for t in self.plan.suite.tasks if t.label in present]
 
     @property
     def demo_counts(self) -> list[int]:

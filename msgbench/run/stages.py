@@ -125,7 +125,8 @@ class EnvPool:
 
     def get(self, spec, n: int, render: bool, variation: dict[str, Any] | None, kwargs: dict[str, Any]):
         key = content_key(dict(task=spec.name, env_id=spec.env_id, env_kwargs=dict(spec.env_kwargs), n=n,
-                               render=render, variation=variation or {}, kwargs=kwargs))
+                               render=render, task_variation=dict(spec.variation),  # a level's options
+                               variation=variation or {}, kwargs=kwargs))
         envs = self.kept.pop(key, None)
         if envs is None:
             envs = make_envs(spec, n, render=render, variation=variation or None, **kwargs)

@@ -70,7 +70,7 @@ def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:
     from rich.table import Table
 
     counts = {DONE: 0, FAILED: 0, MISSING: 0, CORRUPT: 0}
-    tasks = list(dict.fromkeys(c.task.name for c in plan.cells))
+    tasks = list(dict.fromkeys(c.task.label for c in plan.cells))
     cells: dict[tuple[str, str], list[str]] = {}
     for c in plan.cells:
         st = cell_status(suite_dir, c.key)
@@ -79,7 +79,7 @@ def print_status(plan: Plan, suite_dir: Path, console) -> dict[str, int]:
         if st == DONE:
             m = json.loads((cell_dir(suite_dir, c.key) / "metrics.json").read_text())
             text = f"{m['successes']}/{m['episodes']}"
-        cells.setdefault((c.method.label(), c.task.name), []).append(text)
+        cells.setdefault((c.method.label(), c.task.label), []).append(text)
     corrupt = f", {counts[CORRUPT]} corrupt (run redoes them)" if counts[CORRUPT] else ""
     table = Table(title=f"{plan.suite.name}: {counts[DONE]} done, {counts[FAILED]} failed, "
                         f"{counts[MISSING]} to run{corrupt} (of {len(plan.cells)} cells)")

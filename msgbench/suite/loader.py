@@ -18,6 +18,9 @@ from typing import TYPE_CHECKING, Any
 import yaml
 from pydantic import ValidationError
 
+from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
+from msgbench.tasks.levels import LEVEL_SEP
+
 if TYPE_CHECKING:
     from msgbench.suite.schema import Method, Suite
 
@@ -337,12 +340,39 @@ def _format(e: ValidationError, path: Path, lines: dict[Loc, int], origin: dict[
     return "\n".join(msgs)
 
 
+def select_tasks(tasks: Any, wanted: list[str]) -> list[Any]:
+    """The suite's task entries that the command line's ``--tasks`` names: every entry of a
+    task given by name (each of its levels, with its env kwargs), the one entry given by its
+    label (``PickCube@wide``); a task the suite does not list is added as named."""
+    entries = tasks if isinstance(tasks, list) else []
+
+    def name_and_label(entry: Any) -> tuple[Any, Any]:
+        if isinstance(entry, str):
+            return entry.partition(LEVEL_SEP)[0], entry
+        if isinstance(entry, dict):
+            name, level = entry.get("name"), entry.get("level", DEFAULT_LEVEL)
+            return name, name if level == DEFAULT_LEVEL else f"{name}{LEVEL_SEP}{level}"
+        return None, None
+
+    out: list[Any] = []
+    for w in wanted:
+        found = [e for e in entries if w in name_and_label(e)]
+        for e in found or [w]:
+            if not any(e is o for o in out):
+                out.append(e)
+    return out
+
+
 def load_suite(path: str | Path, overrides: dict[str, Any] | None = None) -> Suite:
     """Read, merge, expand and validate a suite file; ``overrides`` replace top-level fields
-    (``eval`` merges), as the command line's --tasks/--seeds/--episodes do."""
+    (``eval`` merges), as the command line's --seeds/--episodes do; ``tasks`` picks the
+    suite's entries of the tasks it names (:func:`select_tasks`), as --tasks does."""
     path = Path(path)
     data, lines = _resolve_extends(path)
     for k, v in (overrides or {}).items():
+        if k == "tasks":
+            data[k] = select_tasks(data.get(k), v)
+            continue
         data[k] = _merge(data.get(k) or {}, v) if isinstance(v, dict) else v
     origin: dict[int, Loc] = {}
     if "methods" in data:

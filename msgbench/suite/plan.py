@@ -22,7 +22,7 @@ from msgbench.policy.priors import PriorConfig
 from msgbench.policy.store import stream_path
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
-from msgbench.suite.schema import EVAL_RENAMED, RENAMED, EvalOptions, Method, Suite, TaskEntry
+from msgbench.suite.schema import DEFAULT_LEVEL, EVAL_RENAMED, RENAMED, EvalOptions, Method, Suite, TaskEntry
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START
 from msgbench.tasks.spec import TaskSpec
@@ -36,10 +36,21 @@ EVAL_NOT_KEYED = {"episodes", "split", "batch"}
 
 
 def task_spec(entry: TaskEntry) -> TaskSpec:
+    """The task as the entry has it: its env kwargs and its level's variation options over
+    the spec's (so they reach the demos, through the demo key, and every evaluation scene)."""
     spec = get_task(entry.name)
     if entry.env_kwargs:
         spec = dataclasses.replace(spec, env_kwargs={**spec.env_kwargs, **entry.env_kwargs})
+    level = entry.variation()
+    if level:
+        spec = dataclasses.replace(spec, variation={**spec.variation, **level})
     return spec
+
+
+def task_identity(entry: TaskEntry) -> dict[str, Any]:
+    """The task as a cell's key holds it: the level only where it is not the default, so
+    the keys of cells made before levels existed hold."""
+    return entry.model_dump(exclude={"level"} if entry.level == DEFAULT_LEVEL else set())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,7 +139,7 @@ class Cell:
         if method[KEY_NAMES["frame_source"]] == "sim":
             del method[KEY_NAMES["frame_source"]]
         rollout = {EVAL_KEY_NAMES.get(k, k): v for k, v in self.eval.model_dump(exclude=EVAL_NOT_KEYED).items()}
-        out = dict(code=versions.EVAL_VERSION, task=self.task.model_dump(), demos=self.demos.key, seed=self.seed,
+        out = dict(code=versions.EVAL_VERSION, task=task_identity(self.task), demos=self.demos.key, seed=self.seed,
                    method=method,
                    streams=[[s.id for s in skill] for skill in self.streams],
                    eval=rollout,
@@ -141,7 +152,8 @@ class Cell:
 
     def describe(self) -> dict[str, Any]:
         m = self.method
-        return dict(suite=self.suite, key=self.key, task=self.task.name, demos=self.n_demos, seed=self.seed,
+        return dict(suite=self.suite, key=self.key, task=self.task.name, level=self.task.level,
+                    demos=self.n_demos, seed=self.seed,
                     method=m.label(), kind="msg" if m.is_msg else "baseline",
                     baseline=m.baseline, composer=m.composer, weighting=m.weighting,
                     particles=m.compose_config().particles if m.is_msg else 1,

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from msgbench.suite.loader import SuiteError, load_suite
+from msgbench.suite.loader import SuiteError, load_suite, select_tasks
 
 if TYPE_CHECKING:
     from msgbench.suite.schema import Suite
@@ -53,7 +53,10 @@ def read_snapshot(path: Path, overrides: dict[str, Any] | None = None) -> Suite:
             for old, new in renamed.items():
                 if isinstance(section, dict) and old in section:
                     section[new] = section.pop(old)
-        data.update(overrides or {})
+        overrides = dict(overrides or {})
+        if "tasks" in overrides:
+            overrides["tasks"] = select_tasks(data.get("tasks"), overrides["tasks"])
+        data.update(overrides)
         return Suite.model_validate(data, context={"check_machine": False})
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValidationError) as e:
         raise SuiteError(f"{path}: not a readable suite snapshot ({e}); run the suite again to rewrite it") from None

@@ -31,6 +31,8 @@ from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.suite import strict
+from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
+from msgbench.tasks.levels import LEVEL_SEP, UnknownLevelError, level_options
 from msgbench.tasks.registry import UnknownTaskError, get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START, RolloutConfig
 from msgbench.tasks.variation import Variation
@@ -195,15 +197,38 @@ class Method(Strict):
 
 
 class TaskEntry(Strict):
-    """A task, optionally with extra ``gym.make`` kwargs (they change the demos too)."""
+    """A task, optionally with extra ``gym.make`` kwargs and a variation level (both change
+    the demos too). ``PickCube@wide`` is short for ``{name: PickCube, level: wide}``."""
 
     name: str
     env_kwargs: dict[str, Any] = Field(default_factory=dict)
+    level: str = Field(DEFAULT_LEVEL, description="a named variation level of the task (msgbench.tasks.levels), "
+                       "for its demos and its evaluation; default: the task as it is")
 
     @model_validator(mode="before")
     @classmethod
     def _shorthand(cls, v: Any) -> Any:
-        return {"name": v} if isinstance(v, str) else v
+        if isinstance(v, str):
+            name, _, level = v.partition(LEVEL_SEP)
+            return {"name": name, "level": level} if level else {"name": name}
+        return v
+
+    @property
+    def label(self) -> str:
+        """The task's name in tables: its name, with ``@level`` unless the level is the default."""
+        return self.name if self.level == DEFAULT_LEVEL else f"{self.name}{LEVEL_SEP}{self.level}"
+
+    def variation(self) -> dict[str, Any]:
+        """The level's variation options ({} for the default level)."""
+        return level_options(self.name, self.level)
+
+    @model_validator(mode="after")
+    def _known_level(self) -> TaskEntry:
+        try:
+            self.variation()
+        except UnknownLevelError as e:
+            raise FieldError(("level",), str(e)) from None
+        return self
 
     @field_validator("name")
     @classmethod
@@ -365,9 +390,9 @@ class Suite(Strict):
                     raise ValueError(f"methods[{seen[key]}] and methods[{i}] have the same {what} ({key}); "
                                      "remove one, or change it")
                 seen[key] = i
-        names = [t.name for t in self.tasks]
+        names = [t.label for t in self.tasks]
         if len(set(names)) != len(names):
-            raise ValueError(f"tasks are listed twice: {names}")
+            raise ValueError(f"tasks are listed twice: {names} (a task may be listed once per level)")
         return self
 
     @model_validator(mode="after")

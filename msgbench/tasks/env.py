@@ -11,7 +11,7 @@ from msgbench.tasks.batch import CpuEnvs, GpuEnvs, scene_builds
 from msgbench.tasks.motion import DTYPE, world_pose
 from msgbench.tasks.scene_variants import SceneOptions, scene_env_id
 from msgbench.tasks.spec import FrameReader, TaskSpec
-from msgbench.tasks.variation import SpawnScale, Variation, scaled_env_id
+from msgbench.tasks.variation import SpawnScale, Variation, YawScale, scaled_env_id
 
 CPU_DEFAULTS = dict(
     obs_mode="state",
@@ -28,7 +28,7 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
     Args:
         spec: the task.
         render: give the env a CPU render backend and ``render_mode="rgb_array"``.
-        variation: ``spawn_scale`` / ``object_scale`` and scene options (``textured``,
+        variation: ``spawn_scale`` / ``yaw_scale`` / ``object_scale`` and scene options (``textured``,
             ``instance``, ``clutter``, ``environment``) over the spec's defaults (see
             :mod:`msgbench.tasks.variation`).
         overrides: extra ``gym.make`` kwargs, applied last.
@@ -53,11 +53,16 @@ def make_env(spec: TaskSpec, *, render: bool = False, variation: dict | None = N
     if var.changes_scene:
         env_id = scene_env_id(env_id, SceneOptions(tuple(spec.objects), var.textured, var.instance,
                                                    var.clutter, var.environment))
+    if var.spawn_scale != 1.0 and not spec.spawn_groups:
+        raise ValueError(f"task {spec.name} declares no spawn groups; spawn_scale must be 1")
+    if var.yaw_scale != 1.0 and not spec.yaw_groups:
+        raise ValueError(f"task {spec.name} declares no yaw groups (its objects' yaw is not drawn from a "
+                         "bounded range); yaw_scale must be 1")
     env = gym.make(env_id, **kwargs)
+    if var.yaw_scale != 1.0:  # turned about each anchor first, then the spawn area scaled
+        env = YawScale(env, spec.yaw_groups, spec.yaw_centers, var.yaw_scale, spec.refresh)
     if var.spawn_scale != 1.0:
-        if not spec.spawn_groups:
-            raise ValueError(f"task {spec.name} declares no spawn groups; spawn_scale must be 1")
-        env = SpawnScale(env, spec.spawn_groups, spec.spawn_center, var.spawn_scale)
+        env = SpawnScale(env, spec.spawn_groups, spec.spawn_center, var.spawn_scale, spec.refresh)
     return env
 
 

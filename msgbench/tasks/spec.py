@@ -21,6 +21,8 @@ if TYPE_CHECKING:
 FrameReader = Callable[[Any], "torch.Tensor"]
 #: Drives a reset env to success through a Motion, labelling skills as it goes.
 Expert = Callable[["Motion"], None]
+#: Recomputes what an env derived from its objects' poses at reset, after a variation moved them.
+Refresh = Callable[[Any], None]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +57,14 @@ class TaskSpec:
             (see :mod:`msgbench.tasks.variation`); empty: the knob is not offered.
         spawn_center: world xy (m) about which ``spawn_scale`` scales.
         size_attrs: env attributes multiplied by ``object_scale`` before the scene is built.
+        yaw_groups: objects that turn together under ``yaw_scale``, anchor first: the
+            anchor's yaw offset from its ``yaw_centers`` entry is scaled and the group turns
+            rigidly about the anchor (see :mod:`msgbench.tasks.variation`); empty: the knob
+            is not offered.
+        yaw_centers: per yaw group, the anchor's nominal yaw (rad): the middle of the yaw
+            range the env draws it from.
+        refresh: recomputes poses the env stored at reset from its objects' poses
+            (PlugCharger's ``goal_pose``), after ``spawn_scale`` or ``yaw_scale`` moved them.
     """
 
     name: str
@@ -71,8 +81,14 @@ class TaskSpec:
     spawn_groups: tuple[tuple[str, ...], ...] = ()
     spawn_center: tuple[float, float] = (0.0, 0.0)
     size_attrs: tuple[str, ...] = ()
+    yaw_groups: tuple[tuple[str, ...], ...] = ()
+    yaw_centers: tuple[float, ...] = ()
+    refresh: Refresh | None = None
 
     def __post_init__(self) -> None:
+        if len(self.yaw_centers) != len(self.yaw_groups):
+            raise ValueError(f"task {self.name}: {len(self.yaw_groups)} yaw groups and {len(self.yaw_centers)} "
+                             "yaw centres; give one centre per group")
         known = set(self.frame_readers) | {EE_FRAME}
         for skill in self.skills:
             unknown = [f for f in skill.stream_frames if f not in known]

@@ -64,5 +64,7 @@ SPEC = TaskSpec(
     expert=expert,
     spawn_groups=(("cabinet",),),
     spawn_center=(0.3, 0.0),
+    yaw_groups=(("cabinet",),),
+    yaw_centers=(0.0,),  # the env draws the cabinet's yaw in +-yaw_range (pi/8) about 0: facing the robot
     description="grasp a cabinet drawer's handle bar and pull the drawer open (built in code)",
 )

@@ -7,6 +7,8 @@ from the peg at rest, then a straight push along the hole axis.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 import msgbench.geometry as g
@@ -65,5 +67,9 @@ SPEC = TaskSpec(
     expert=expert,
     spawn_groups=(("peg", "box"),),
     spawn_center=(0.0, -0.16),
+    # ManiSkill draws the box's yaw in pi/2 +- pi/8 (the hole's direction) and the peg's in
+    # pi/2 +- pi/3, already a third of a turn: only the box's range is widened
+    yaw_groups=(("box",),),
+    yaw_centers=(math.pi / 2,),
     description="grasp a peg and insert it sideways into the hole of a box",
 )

@@ -51,6 +51,15 @@ def expert(m: Motion) -> None:
     m.move_to(carry_target(m, "charger", goal), lin_speed=0.0015, ang_speed=0.02, settle=5)
 
 
+def refresh(env) -> None:
+    """The plugged-in pose the env stores at reset from the receptacle's pose (ManiSkill's
+    ``_initialize_episode``), recomputed after a variation moved the receptacle."""
+    import sapien
+    from transforms3d.euler import euler2quat
+
+    env.goal_pose = env.receptacle.pose * sapien.Pose(q=euler2quat(0, 0, math.pi))
+
+
 def _out(goal: torch.Tensor, distance: float) -> torch.Tensor:
     """The goal pose backed out of the slots by ``distance`` along the slot axis (goal x)."""
     offset = g.identity_pose(1, dtype=DTYPE)
@@ -68,5 +77,10 @@ SPEC = TaskSpec(
     expert=expert,
     spawn_groups=(("charger", "receptacle"),),
     spawn_center=(-0.06, 0.0),
+    # ManiSkill draws the receptacle's yaw in pi +- pi/8 and the charger's in +-pi/3, already
+    # two thirds of a half turn: only the receptacle's range is widened
+    yaw_groups=(("receptacle",),),
+    yaw_centers=(math.pi,),
+    refresh=refresh,
     description="grasp a charger and plug it into a wall receptacle",
 )

@@ -55,5 +55,7 @@ SPEC = TaskSpec(
     expert=expert,
     spawn_groups=(("tap",),),
     spawn_center=(0.05, 0.12),
+    yaw_groups=(("tap",),),
+    yaw_centers=(0.0,),  # the env draws the tap's yaw in +-yaw_range (pi/8) about 0: lever at the robot
     description="grasp a tap's lever and turn it about its spindle (built in code)",
 )
