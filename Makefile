@@ -8,8 +8,9 @@ setup:
 run: setup
 	.venv/bin/msgbench run suites/smoke.yaml; status=$$?; .venv/bin/msgbench report smoke && exit $$status
 
+# The test modules on every core (a module's tests stay together: they share its fixtures).
 test: setup
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q -n auto --dist loadfile
 
 # The linter and the import contracts alone (the tests run them too: tests/test_lint.py).
 lint: setup

@@ -217,10 +217,23 @@ def test_a_worker_keeps_the_envs_of_each_level_apart(monkeypatch):
     assert pool.get(default, 2, False, None, {}) is first
 
 
-def test_the_calibration_script_writes_the_chosen_levels(tmp_path):
-    import subprocess
+def _run_calibrate(monkeypatch, capsys, *args: str) -> tuple[int, str]:
+    """benchmarks/calibrate_levels.py's main() with these arguments: (exit status, stderr)."""
     import sys
 
+    script = _calibrate()
+    monkeypatch.setattr(sys, "argv", ["calibrate_levels.py", *args])
+    try:
+        script.main()
+        code = 0
+    except SystemExit as e:
+        code = 0 if e.code in (None, 0) else 1
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+    return code, capsys.readouterr().err
+
+
+def test_the_calibration_script_writes_the_chosen_levels(tmp_path, monkeypatch, capsys):
     from msgbench.run.results import write_cell
 
     suite_file = ROOT / "suites" / "calibrate_levels.yaml"
@@ -232,10 +245,9 @@ def test_the_calibration_script_writes_the_chosen_levels(tmp_path):
                      skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
         write_cell(tmp_path / "results" / plan.suite.name, cell, dict(episodes=rows), 1.0)
     out = tmp_path / "variation.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "calibrate_levels.py"), str(suite_file),
-                           "--results", str(tmp_path / "results"), "--out", str(out)],
-                          capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    code, err = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
+                           "--out", str(out))
+    assert code == 0, err
     got = json.loads(out.read_text())
     assert got["method"] == "object frame" and got["split"] == "val" and got["band"] == [0.3, 0.7]
     assert got["seeds"] == [5000, 5029] and "commit" in got
@@ -243,16 +255,11 @@ def test_the_calibration_script_writes_the_chosen_levels(tmp_path):
     wide = got["tasks"]["PickCube"]["levels"]["wide"]
     assert wide["options"] == level_options("PickCube", "wide") and wide["episodes"] == 90
     assert wide["ci95"][0] < 0.5 < wide["ci95"][1]
-    refused = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "calibrate_levels.py"), str(suite_file),
-                              "--results", str(tmp_path / "results"), "--out", str(out), "--method", "global"],
-                             capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert refused.returncode != 0 and "reads the object-frame baseline only" in refused.stderr
+    code, err = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
+                           "--out", str(out), "--method", "global")
+    assert code != 0 and "reads the object-frame baseline only" in err
 
 
-def test_the_calibration_script_refuses_the_evaluation_seeds():
-    import subprocess
-    import sys
-
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "calibrate_levels.py"),
-                           str(ROOT / "suites" / "smoke.yaml")], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert proc.returncode != 0 and "smoke.yaml: eval.split is 'test'" in proc.stderr
+def test_the_calibration_script_refuses_the_evaluation_seeds(monkeypatch, capsys):
+    code, err = _run_calibrate(monkeypatch, capsys, str(ROOT / "suites" / "smoke.yaml"))
+    assert code != 0 and "smoke.yaml: eval.split is 'test'" in err
