@@ -18,6 +18,7 @@ this process) are passed in (:class:`Stages`, ``run.executor``).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
 import json
@@ -98,7 +99,7 @@ class _Finished:
     attempt: int
 
 
-class _Handler:
+class _Handler(abc.ABC):
     """One job kind's rules; the driver calls these and branches on no kind."""
 
     kind = ""
@@ -112,9 +113,9 @@ class _Handler:
     def check(self, ident: Any, out: Any) -> None:
         """Verify what a worker returned before it is written (raise: the job failed)."""
 
+    @abc.abstractmethod
     def store(self, ident: Any, done: _Finished) -> None:
         """Write a finished job's artefact and log it."""
-        raise NotImplementedError
 
     def fail(self, ident: Any, text: str) -> None:
         """A job failed after its retries: what needs its artefact fails with it."""

@@ -75,6 +75,9 @@ SPEC = TaskSpec(
     frame_readers={"charger": actor("charger"), "receptacle": actor("receptacle")},
     skills=(Skill("grasp", (EE_FRAME, "charger")), Skill("plug", ("charger", "receptacle"))),
     expert=expert,
+    # 2: the plugged-in goal follows the receptacle when a variation moves it (``refresh``);
+    # demo sets recorded under spawn_scale before had their success checked at the old goal
+    expert_version=2,
     spawn_groups=(("charger", "receptacle"),),
     spawn_center=(-0.06, 0.0),
     # ManiSkill draws the receptacle's yaw in pi +- pi/8 and the charger's in +-pi/3, already
