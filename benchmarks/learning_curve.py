@@ -30,9 +30,10 @@ from pathlib import Path
 
 import torch
 
+from msgbench.data.demos import HELD_OUT_SEED
 from msgbench.data.skills import skill_timeouts
 from msgbench.policy.baselines import baseline_streams
-from msgbench.policy.chunk_error import HELD_OUT_SEED, chunk_errors
+from msgbench.policy.chunk_error import chunk_errors
 from msgbench.policy.network import NetConfig
 from msgbench.policy.single import SingleStreamPolicy
 from msgbench.policy.store import get_stream

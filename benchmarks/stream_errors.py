@@ -22,7 +22,8 @@ from pathlib import Path
 import torch
 
 from msgbench.compose.weights import SCHEDULES, schedule
-from msgbench.policy.chunk_error import HELD_OUT_SEED, chunk_errors
+from msgbench.data.demos import HELD_OUT_SEED
+from msgbench.policy.chunk_error import chunk_errors
 from msgbench.policy.flow import STEPS
 from msgbench.policy.store import load_stream
 from msgbench.run.stages import EVAL_DTYPE, n_samples

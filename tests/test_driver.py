@@ -308,3 +308,52 @@ def test_a_worker_reuses_its_envs_across_cells_and_results_do_not_change(copy_of
         kept.close()
         fresh.close()
     assert rows(after) == rows(alone) and len(rows(alone)) == 2
+
+
+EARLY_STOP_SUITE = f"""extends: {REPO / 'suites' / 'ci.yaml'}
+name: stop
+methods: [object_frame]
+train: {{steps: 60, batch: 64, early_stop: {{patience: 10, check_every: 10, held_out: 1}}}}
+eval: {{episodes: 1, max_steps: 8}}
+traces: {{episodes: 0}}
+"""
+
+
+def test_early_stopping_streams_wait_for_their_held_out_demos(copy_of):
+    """With early_stop, each task records one held-out demo set (from HELD_OUT_SEED, apart
+    from the training demos); its streams start once both sets exist, check on it, stop
+    at most at their budget, and record where they stopped in the event and checkpoint."""
+    from msgbench.data.demos import HELD_OUT_SEED
+    from msgbench.policy.checkpoint_header import read_metadata
+
+    root, _ = copy_of
+    plan = _plan(root, EARLY_STOP_SUITE)
+    held = [j for j in plan.demo_jobs.values() if j.seed == HELD_OUT_SEED]
+    assert len(held) == 1 and held[0].n == 1 and all(j.held_out == held[0] for j in plan.stream_jobs.values())
+    summary = _run(plan, root)
+    assert (summary.done, summary.failed) == (1, 0)
+    recorded = _events(plan, root, "demos_recorded")
+    assert [e["key"] for e in recorded] == [held[0].key]  # the training demos were in the cache
+    trained = _events(plan, root, "stream_trained")
+    assert len(trained) == 2
+    for e in trained:
+        assert e["budget"] == 60 and 10 <= e["best_step"] <= e["steps"] <= 60
+        assert e["steps"] == 60 or e["steps"] - e["best_step"] >= 10  # stopped: a patience past the best
+        extra = read_metadata(Path(e["path"]))["extra"]
+        assert extra["held_out"] == held[0].key and extra["steps"] == e["steps"]
+
+
+def test_failed_held_out_demos_fail_the_cells_as_a_dependency(copy_of):
+    root, _ = copy_of
+    plan = _plan(root, EARLY_STOP_SUITE)
+
+    def record(job, threads=1):
+        if job.seed != plan.suite.demo_seed:
+            raise RuntimeError("no held-out demos today")
+        return stages.run_demo_job(job, threads)
+
+    summary = _run(plan, root, Stages(record=record))
+    assert (summary.done, summary.failed) == (0, 1) and not _events(plan, root, "stream_trained")
+    failed = json.loads(next((root / "results" / "stop" / "cells").glob("*/failed.json")).read_text())
+    assert failed["stage"] == "dependency" and "held-out demos" in failed["error"]
+    assert "no held-out demos today" in failed["error"]

@@ -167,3 +167,47 @@ def test_bootstrap_interval_covers_the_mean_and_shrinks():
     assert lo1 <= m1 <= hi1 and lo2 <= m2 <= hi2
     assert (hi2 - lo2) < (hi1 - lo1) / 3
     assert abs(m2 - 0.5) < 0.06
+
+
+SCALING = """\
+name: fig7
+tasks: [PickCube, StackCube]
+demos: [5, 50]
+seeds: [0, 1]
+methods:
+  - {baseline: global, name: global frame}
+  - {baseline: object_frame, name: object frame}
+  - {composer: ensemble, weighting: exponential, name: MSG ensemble}
+eval: {episodes: 20}
+"""
+# success per (method, demos): MSG at 5 equals the global frame at 50; the object frame
+# trails MSG by 0.3 at 5 demos and meets it at 50
+SCALING_RATES = {("global frame", 5): 0.1, ("global frame", 50): 0.5, ("object frame", 5): 0.2,
+                 ("object frame", 50): 0.7, ("MSG ensemble", 5): 0.5, ("MSG ensemble", 50): 0.7}
+
+
+def test_scaling_claims_state_both_paper_claims_with_paired_intervals(tmp_path):
+    from msgbench.report.tables import scaling_claims
+
+    path = tmp_path / "fig7.yaml"
+    path.write_text(SCALING)
+    suite = load_suite(path)
+    plan = make_plan(suite)
+    suite_dir = tmp_path / "results" / "fig7"
+    for cell in plan.cells:
+        wins = round(SCALING_RATES[(cell.method.label(), cell.n_demos)] * 20)
+        rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
+        write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    claims = scaling_claims(Results(plan, suite_dir))
+    assert (claims.fewest, claims.most) == (5, 50)
+    row = claims.against_global.loc["MSG ensemble at 5 vs global frame at 50"]
+    assert row["PickCube"].startswith("+0.00 [") and row["multi-object avg"].startswith("+0.00 [")
+    gap = claims.gap.loc["MSG ensemble vs object frame"]
+    assert gap["5 demos"].startswith("+0.30 [") and gap["50 demos"].startswith("+0.00 [")
+    assert "MSG ensemble vs object frame (StackCube)" in claims.gap.index
+    first, second = claims.lines
+    assert "MSG ensemble with 5 demos minus global frame with 50" in first and "not separated" in first
+    assert "+0.30 [" in second and "the gap changed by -0.30 [" in second and "it shrank" in second
+    md = write_report(suite, suite_dir, tmp_path / "reports")[0].read_text()
+    assert "## Data scaling: the paper's two claims" in md and "it shrank" in md

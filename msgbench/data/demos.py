@@ -27,6 +27,10 @@ FORMAT_VERSION = 2  # 2: SHA256SUMS beside the manifest
 H5_NAME = "trajectories.h5"
 JSON_NAME = "trajectories.json"
 MANIFEST_NAME = "manifest.json"
+# demos no stream trains on, for early stopping and the chunk error: reset seeds inside the
+# validation range, past its episodes (val seeds from 5000, test seeds from 10000)
+HELD_OUT_SEED = 7_000
+HELD_OUT_DEMOS = 5  # per task
 
 
 class DemoFileError(RuntimeError):

@@ -18,6 +18,7 @@ import torch
 from msgbench.data.dataset import StreamSamples
 from msgbench.geometry import to_world
 from msgbench.policy import rng
+from msgbench.policy.chunk_error import held_out_error
 from msgbench.policy.flow import geodesic, target_velocity
 from msgbench.policy.priors import MixtureData
 from msgbench.policy.stream import StreamConfig, StreamModel
@@ -25,6 +26,7 @@ from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
 SCHEDULES = ("cosine", "constant")
+EARLY_STOP_PATIENCE = 500  # steps; provisional until benchmarks/early_stop.py has measured it
 
 
 class TrainingError(RuntimeError):
@@ -33,8 +35,11 @@ class TrainingError(RuntimeError):
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """steps: optimiser steps; batch: samples per step; ema: EMA decay of the weights;
-    schedule: the learning rate after warm-up, "cosine" (to 0 at ``steps``) or "constant"."""
+    """steps: optimiser steps (with ``patience``, the most); batch: samples per step; ema:
+    EMA decay of the weights; schedule: the learning rate after warm-up, "cosine" (to 0
+    at ``steps``) or "constant"; patience: stop once the held-out chunk error, checked
+    every ``check_every`` steps, has not improved for this many steps, and keep the best
+    checked weights (None: train every step)."""
 
     steps: int = 2000  # chosen by benchmarks/learning_curve.py (docs/tuning.md, "Training budget")
     batch: int = 128
@@ -47,6 +52,8 @@ class TrainConfig:
     logvar_weight: float = 0.1
     rotation_weight: float = 10.0
     schedule: str = "cosine"
+    patience: int | None = None
+    check_every: int = 100
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1:
@@ -55,9 +62,26 @@ class TrainConfig:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.patience is not None and (self.patience < 1 or self.check_every < 1):
+            raise ValueError(f"patience and check_every must be >= 1, got {self.patience}, {self.check_every}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The options as keys hold them: the early-stop ones only when it is on, so the
+        keys of full-budget streams stay as they were before early stopping existed."""
+        out = dataclasses.asdict(self)
+        if self.patience is None:
+            del out["patience"], out["check_every"]
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class FitRecord:
+    """What one training did: the steps it ran, and with held-out samples the step of the
+    best check and its held-out error (``chunk_error.held_out_error``)."""
+
+    steps: int
+    best_step: int | None = None
+    held_out_error: float | None = None
 
 
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -94,12 +118,26 @@ def build_stream(samples: StreamSamples, cfg: StreamConfig, *, frame: str, skill
 
 
 def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, *, frame: str,
-                 skill: int, task: str, progress: Callable[[int, float], None] | None = None) -> StreamModel:
-    """Train one stream on its local-frame samples; returns the EMA model in eval mode.
+                 skill: int, task: str, progress: Callable[[int, float], None] | None = None,
+                 held_out: StreamSamples | None = None,
+                 on_check: Callable[[int, float, StreamModel], None] | None = None) -> StreamModel:
+    """Train one stream on its local-frame samples; returns the EMA model in eval mode, with
+    its ``FitRecord`` as ``fit_record``.
+
+    With ``held_out`` (samples of demos it does not train on), the EMA's held-out chunk
+    error is checked every ``train.check_every`` steps and at the last, and passed to
+    ``on_check(step, error, ema)``. The checks draw from their own generator, so the
+    weights are those of training without them. With ``train.patience`` the training
+    stops at the first check ``patience`` steps past the best one, and returns the best.
 
     Raises:
         TrainingError: NaN/inf in the data, or a non-finite loss (naming the stream and step).
+        ValueError: ``train.patience`` without ``held_out``.
     """
+    if train.patience is not None and held_out is None:
+        raise ValueError(f"stream {task}/skill{skill}/{frame}: early stopping (patience) needs held-out samples")
+    if held_out is not None:
+        _check_finite(held_out, f"{task}/skill{skill}/{frame} (held out)")
     torch.manual_seed(train.seed)
     gen = torch.Generator().manual_seed(train.seed)
     model = build_stream(samples, cfg, frame=frame, skill=skill, task=task)
@@ -114,6 +152,8 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
     lv_target = model.norm.to_model("logvar", lv, linear=slice(0, 3 if cfg.logvar_dims == 6 else 1))
     M = len(samples)
     vel_weight = torch.tensor([1.0] * 3 + [train.rotation_weight] * 3 + [1.0], dtype=x1.dtype, device=x1.device)
+    best = _Best()
+    step = -1
     for step in range(train.steps):
         # the draws are the CPU generator's (the same weights on every device), then moved
         idx = rng.randint(M, (train.batch,), generator=gen, device=x1.device)
@@ -139,7 +179,34 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
                 be.copy_(bm)
         if progress is not None:
             progress(step + 1, float(loss.detach()))
+        if held_out is not None and ((step + 1) % train.check_every == 0 or step + 1 == train.steps):
+            if best.check(step + 1, ema, held_out, on_check, keep=train.patience is not None):
+                if train.patience is not None and step + 1 - best.step >= train.patience:
+                    break
+    if train.patience is not None:
+        ema.load_state_dict(best.state)
+    ema.fit_record = FitRecord(steps=step + 1, best_step=best.step if held_out is not None else None,
+                               held_out_error=best.error if held_out is not None else None)
     return ema.eval()
+
+
+class _Best:
+    """The best held-out check so far (its step, error and, when kept, the EMA's weights)."""
+
+    def __init__(self) -> None:
+        self.step, self.error, self.state = 0, math.inf, None
+
+    def check(self, step: int, ema: StreamModel, held_out: StreamSamples, on_check, keep: bool) -> bool:
+        """Check the EMA at ``step``; True when it did not improve on the best."""
+        error = held_out_error(ema, held_out)  # no dropout or batch norm: the mode does not matter
+        if on_check is not None:
+            on_check(step, error, ema)
+        if error < self.error:
+            self.step, self.error = step, error
+            if keep:
+                self.state = copy.deepcopy(ema.state_dict())
+            return False
+        return True
 
 
 @torch.no_grad()

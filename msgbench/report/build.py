@@ -25,6 +25,7 @@ from msgbench.report.tables import (
     main_table,
     problem_cells,
     provenance_warning,
+    scaling_claims,
     scaling_data,
     transfer_table,
 )
@@ -151,7 +152,21 @@ def _scaling_sections(s: Suite, r: Results, figdir: Path) -> list[Section]:
     if len(r.demo_counts) < 2:
         return []
     fig = plots.scaling(scaling_data(r), figdir / "scaling.png", _budget(s))
-    return [("Data scaling", f"Success vs number of demos; training budget: {_budget(s)}.", [fig])]
+    out = [("Data scaling", f"Success vs number of demos (95% Wilson intervals); training budget: {_budget(s)}.",
+            [fig])]
+    claims = scaling_claims(r)
+    if claims is None:
+        return out
+    text = ["Each difference has a bootstrap 95% interval, paired on the evaluation scenes the two "
+            "cells share (same training seed); an interval above 0 says the first is above the second."]
+    text += ["", *[f"- {line}" for line in claims.lines]]
+    if claims.against_global is not None:
+        text += ["", f"MSG with {claims.fewest} demos minus the global frame with {claims.most}:", "",
+                 markdown_table(claims.against_global, "MSG vs global frame")]
+    if claims.gap is not None:
+        text += ["", "MSG minus the object frame at every demo count:", "",
+                 markdown_table(claims.gap, "MSG vs object frame")]
+    return out + [("Data scaling: the paper's two claims", "\n".join(text), [])]
 
 
 def _weight_sections(r: Results, figdir: Path) -> list[Section]:

@@ -117,15 +117,16 @@ class Results:
         return [g for g in out if g]
 
     def paired_differences(self, a: str, b: str, tasks: list[str], demos: int,
-                           variation: str | None = None) -> list[list[np.ndarray]] | None:
+                           variation: str | None = None, demos_b: int | None = None) -> list[list[np.ndarray]] | None:
         """Per task, per training seed: method a's episode outcomes minus b's on the same
         evaluation scenes, the nested input of a paired bootstrap. None unless every finished
-        cell of either method has a partner with the same scenes (then the deltas are unpaired)."""
+        cell of either method has a partner with the same scenes (then the deltas are unpaired).
+        ``demos_b``: b's demo count, where it is not a's (data scaling's claims)."""
         out = []
         for task in tasks:
             cells = []
-            for method in (a, b):
-                rows = self._rows(method, [task], demos, variation)
+            for method, n in ((a, demos), (b, demos if demos_b is None else demos_b)):
+                rows = self._rows(method, [task], n, variation)
                 cells.append({seed: key for seed, key in zip(rows["seed"], rows["key"]) if key in self.episodes})
             if set(cells[0]) != set(cells[1]):
                 return None
@@ -254,21 +255,95 @@ def ablation_table(r: Results, demos: int) -> pd.DataFrame | None:
     return pd.DataFrame.from_dict(rows, orient="index") if rows else None
 
 
-def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int) -> str:
+def _delta(r: Results, a: str, b: str, tasks: list[str], demos: int,
+           demos_b: int | None = None) -> tuple[float, float, float] | None:
     """a minus b with a 95% interval: a paired bootstrap over the shared evaluation scenes
     (methods meet the same scenes, so what is hard for one is hard for the other); unpaired
-    where the cells do not pair; Newcombe's interval where the differences do not vary."""
-    ga, gb = r.groups(a, tasks, demos), r.groups(b, tasks, demos)
+    where the cells do not pair; Newcombe's interval where the differences do not vary.
+    ``demos_b``: b's demo count where it is not a's. None: a side has no episodes."""
+    nb = demos if demos_b is None else demos_b
+    ga, gb = r.groups(a, tasks, demos), r.groups(b, tasks, nb)
     if not ga or not gb:
-        return "–"
-    paired = r.paired_differences(a, b, tasks, demos)
+        return None
+    paired = r.paired_differences(a, b, tasks, demos, demos_b=demos_b)
     delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
     pa, pb = _pooled(ga), _pooled(gb)
     flat = lambda x: x.min() == x.max()  # noqa: E731
     if (flat(_pooled(paired)) if paired else (flat(pa) and flat(pb))):
         # nothing varies to resample: the bootstrap collapses to a point
         lo, hi = newcombe_interval(int(pa.sum()), len(pa), int(pb.sum()), len(pb))
-    return f"{delta:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+    return delta, lo, hi
+
+
+def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int, demos_b: int | None = None) -> str:
+    d = _delta(r, a, b, tasks, demos, demos_b)
+    return "–" if d is None else _interval_text(d)
+
+
+def _interval_text(d: tuple[float, float, float]) -> str:
+    return f"{d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]"
+
+
+def _verdict(d: tuple[float, float, float]) -> str:
+    return "above" if d[1] > 0 else "below" if d[2] < 0 else "not separated (the interval holds 0)"
+
+
+@dataclasses.dataclass
+class ScalingClaims:
+    """The paper's two data-scaling claims, as measured. ``fewest``/``most``: the suite's
+    smallest and largest demo counts; ``against_global``: MSG at ``fewest`` minus the global
+    frame at ``most``, per column; ``gap``: MSG minus the object frame at every count, per
+    column; ``closing``: per MSG method, how the gap over every task changed from ``fewest``
+    to ``most`` (a bootstrap of the two paired gaps); ``lines``: the claims in words."""
+
+    fewest: int
+    most: int
+    against_global: pd.DataFrame | None
+    gap: pd.DataFrame | None
+    lines: list[str]
+
+
+def scaling_claims(r: Results) -> ScalingClaims | None:
+    """MSG with the fewest demos against the global frame with the most (the paper: MSG at 5
+    demos matches the global frame at its largest count), and whether MSG's gap to the
+    object frame closes as the data grows. None without two demo counts and MSG methods."""
+    counts = r.demo_counts
+    msgs = [label for label, m in r.methods.items() if _default_options(m)]
+    glob = next((label for label, m in r.methods.items() if m.baseline == "global"), None)
+    obj = next((label for label, m in r.methods.items()
+                if m.baseline == "object_frame" and m.frame_source == "sim"), None)
+    if len(counts) < 2 or not msgs or (glob is None and obj is None):
+        return None
+    fewest, most = counts[0], counts[-1]
+    cols = _columns(r.tasks)
+    everything = r.tasks
+    lines: list[str] = []
+    against = gap = None
+    if glob is not None:
+        against = pd.DataFrame.from_dict(
+            {f"{a} at {fewest} vs {glob} at {most}": {c: _delta_text(r, a, glob, ts, fewest, most)
+                                                     for c, ts in cols.items()} for a in msgs}, orient="index")
+        for a in msgs:
+            d = _delta(r, a, glob, everything, fewest, most)
+            if d is not None:
+                lines.append(f"{a} with {fewest} demos minus {glob} with {most}, over every task: "
+                             f"{_interval_text(d)}: {_verdict(d)}.")
+    if obj is not None:
+        rows = {}
+        for a in msgs:
+            rows[f"{a} vs {obj}"] = {f"{n} demos": _delta_text(r, a, obj, everything, n) for n in counts}
+            for task in (r.tasks if len(r.tasks) > 1 else []):
+                rows[f"{a} vs {obj} ({task})"] = {f"{n} demos": _delta_text(r, a, obj, [task], n) for n in counts}
+            lo_gap, hi_gap = (r.paired_differences(a, obj, everything, n) for n in (fewest, most))
+            if lo_gap and hi_gap:
+                change = bootstrap_delta_ci(hi_gap, lo_gap)
+                first, last = _delta(r, a, obj, everything, fewest), _delta(r, a, obj, everything, most)
+                trend = "it grew" if change[1] > 0 else "it shrank" if change[2] < 0 else "no change separated from 0"
+                lines.append(f"{a} minus {obj}, over every task: {_interval_text(first)} with {fewest} demos, "
+                             f"{_interval_text(last)} with {most}; the gap changed by {_interval_text(change)} "
+                             f"({trend}).")
+        gap = pd.DataFrame.from_dict(rows, orient="index")
+    return ScalingClaims(fewest, most, against, gap, lines)
 
 
 def transfer_table(r: Results, task: str, demos: int) -> pd.DataFrame | None:

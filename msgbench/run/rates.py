@@ -134,6 +134,8 @@ def update_train_rate(job, info: dict[str, Any], cache: Path | None = None) -> N
         return
     rates = load_rates(cache)
     _mix(rates, ("train_step_s", train_class(job.cfg, job.train)), info["seconds"] / info["steps"])
+    if job.train.patience is not None and info.get("budget"):  # where early stopping ends, per task
+        _mix(rates, ("train_stop_fraction", job.demos.task.name), info["steps"] / info["budget"])
     _save(rates, cache)
 
 
@@ -260,7 +262,7 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
         floor = env_floor(task, None if per_skill is None else job.n * sum(per_skill))
         acc["demos"].add(None if rate is None else rate * job.n, floor)
 
-    guessed = 0
+    guessed = at_budget = 0
     for job in stream_jobs:
         cls = train_class(job.cfg, job.train)
         n = job.train.steps
@@ -271,6 +273,12 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
                 guessed += n is not None
             if n is None:
                 missing.add("training steps of epoch budgets (known once their demos are recorded)")
+        if n is not None and job.train.patience is not None:
+            fraction = rates.get("train_stop_fraction", {}).get(job.demos.task.name)
+            if fraction is None:
+                at_budget += 1
+            else:
+                n = max(1, round(n * fraction))
         rate = rates.get("train_step_s", {}).get(cls)
         if rate is None and n is not None:
             missing.add(f"training seconds per step for {cls}")
@@ -280,6 +288,9 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
         floor = (None if gflops is None or n is None
                  else train_step_flops(job.cfg, job.train.batch) * n / (gflops * 1e9))
         acc["training"].add(None if rate is None or n is None else rate * n, floor)
+    if at_budget:
+        notes.append(f"{at_budget} early-stopping streams at their full budget (an upper bound): no run has "
+                     "measured where that task's streams stop")
     if guessed:
         notes.append(f"training steps of {guessed} epoch-budget streams from the measured steps per skill of a "
                      "demo times the demo count (their demos are not recorded yet)")

@@ -64,7 +64,7 @@ class Stages:
     """What a worker runs for each job kind (``run.stages``); a test may wrap one."""
 
     record: Callable = stages.run_demo_job  # (DemoJob, threads) -> demo set files
-    train: Callable = stages.run_stream_job  # (StreamJob, demo files, threads) -> (checkpoint bytes, info)
+    train: Callable = stages.run_stream_job  # (StreamJob, demo files, threads[, held-out files]) -> (bytes, info)
     evaluate: Callable = stages.run_cell_job  # (Cell, demo files, streams' bytes per skill, threads) -> rows
 
 
@@ -144,9 +144,10 @@ class _Demos(_Handler):
             d.submit(self, key, lambda job=job: d.record(job, d.threads))
 
     def ready(self, key: str, files) -> None:
-        """Share the demo set with the workers and start the streams trained on it."""
-        self.d.demo_ref[key] = self.d.executor.put(files)
-        self.d.streams.start(self.d.streams_of.get(key, []))
+        """Share the demo set with the workers and start the streams that needed it last."""
+        d = self.d
+        d.demo_ref[key] = d.executor.put(files)
+        d.streams.start([j for j in d.streams_of.get(key, []) if all(k in d.demo_ref for k in j.demo_keys)])
 
     def check(self, key: str, out) -> None:
         verify_files(out, self.d.plan.demo_jobs[key].path(self.d.cache), "the task is run again")
@@ -169,7 +170,7 @@ class _Streams(_Handler):
 
     def start(self, jobs: list[StreamJob]) -> None:
         d = self.d
-        for job in jobs:  # each job once: called when its demo set becomes ready
+        for job in jobs:  # each job once: called when the last of its demo sets becomes ready
             path = self.path(job)
             if path.is_file():
                 blob = path.read_bytes()
@@ -182,7 +183,10 @@ class _Streams(_Handler):
                     d.log("stream_cached", job.id, path=str(path))
                     d.progress.advance(self.kind, job.id)
                     continue
-            d.submit(self, job.id, lambda job=job: d.train(job, d.demo_ref[job.demos.key], d.threads))
+            # the held-out demos only for a stream that stops early: a 3-argument stage still serves the rest
+            held = (d.demo_ref[job.held_out.key],) if job.held_out else ()
+            d.submit(self, job.id, lambda job=job, held=held: d.train(job, d.demo_ref[job.demos.key], d.threads,
+                                                                      *held))
 
     def check(self, ident: str, out) -> None:
         verify_checkpoint(out[0], self.path(self.d.plan.stream_jobs[ident]))
@@ -214,6 +218,8 @@ class _Cells(_Handler):
             return f"demos {cell.demos.key} failed:\n{failed[cell.demos.key]}"
         for skill in cell.streams:
             for job in skill:
+                if job.held_out is not None and job.held_out.key in failed:
+                    return f"held-out demos {job.held_out.key} failed:\n{failed[job.held_out.key]}"
                 if job.id in failed:
                     return f"stream {job.choice.frame} (skill {job.choice.skill}) failed:\n{failed[job.id]}"
         return None
@@ -279,7 +285,8 @@ class _Driver:
         self._demo_sets: dict[str, Any] = {}
         self.streams_of: dict[str, list[StreamJob]] = {}  # demo key -> the streams trained on it
         for job in streams:
-            self.streams_of.setdefault(job.demos.key, []).append(job)
+            for key in job.demo_keys:
+                self.streams_of.setdefault(key, []).append(job)
 
     def run(self, demo_keys: set[str], cells: list[Cell]) -> None:
         self.demos.start(demo_keys)
@@ -415,7 +422,7 @@ def run_plan(plan: Plan, suite_dir: Path, *, workers: int | None = None, address
     todo = _cells_to_run(plan, suite_dir, log)
     skipped = len(plan.cells) - len(todo)
     streams = {j.id: j for c in todo for s in c.streams for j in s}
-    demo_keys = {c.demos.key for c in todo}
+    demo_keys = {c.demos.key for c in todo} | {k for j in streams.values() for k in j.demo_keys}
     totals = dict(demos=len(demo_keys), streams=len(streams), cells=len(plan.cells))
     eta = Eta.for_run(plan, todo, [plan.demo_jobs[k] for k in sorted(demo_keys)], list(streams.values()),
                       rates.load_rates(cache), workers, cache)

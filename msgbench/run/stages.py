@@ -76,18 +76,30 @@ def run_demo_job(job: DemoJob, threads: int = 1) -> Files:
         return read_folder(ds.path)
 
 
-def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1) -> tuple[bytes, dict[str, Any]]:
-    """Train one stream; returns the checkpoint's bytes and what the record needs."""
+def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1,
+                   held_out_files: Files | None = None) -> tuple[bytes, dict[str, Any]]:
+    """Train one stream; returns the checkpoint's bytes and what the record needs (the
+    steps it ran: fewer than its budget where it stopped early)."""
     _threads(threads)
     demos = local_demos(job.demos, demo_files)
+    held_out = None
+    if job.held_out is not None:
+        if held_out_files is None:
+            raise ValueError(f"stream {job.choice.frame} (skill {job.choice.skill}) stops early but was given "
+                             "no held-out demos")
+        held_out = local_demos(job.held_out, held_out_files)
     m = n_samples(job, demos)
     train = job.train_config(m)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="msgbench-stream-") as root:
-        get_stream(demos, job.choice, job.cfg, train, root=Path(root))
+        model, _ = get_stream(demos, job.choice, job.cfg, train, root=Path(root), held_out=held_out)
         path = job.path(m, Path(root))
         blob = path.read_bytes()
-    return blob, dict(samples=m, steps=train.steps, seconds=time.perf_counter() - t0)
+    fit = model.fit_record
+    info = dict(samples=m, steps=fit.steps, budget=train.steps, seconds=time.perf_counter() - t0)
+    if fit.best_step is not None:
+        info.update(best_step=fit.best_step, held_out_error=fit.held_out_error)
+    return blob, info
 
 
 def build_policy(cell: Cell, streams, demos):

@@ -15,7 +15,7 @@ from typing import Any
 
 from msgbench import versions
 from msgbench.cache import cache_root, content_key
-from msgbench.data.demos import demo_key
+from msgbench.data.demos import HELD_OUT_SEED, demo_key
 from msgbench.policy.baselines import StreamChoice, baseline_streams, msg_streams
 from msgbench.policy.network import NetConfig
 from msgbench.policy.priors import PriorConfig
@@ -79,13 +79,20 @@ class StreamJob:
     cfg: StreamConfig
     train: TrainConfig
     epochs: float | None = None
+    held_out: DemoJob | None = None  # the demos that early stopping checks on (train.patience)
 
     @cached_property
     def id(self) -> str:
         """Identity before the step count is resolved (equal to the key's inputs otherwise)."""
+        held = dict(held_out=self.held_out.key) if self.held_out else {}  # absent: the keys of before
         return content_key(dict(demos=self.demos.key, choice=dataclasses.asdict(self.choice),
                                 cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs,
-                                code=versions.TRAIN_VERSION))
+                                code=versions.TRAIN_VERSION, **held))
+
+    @property
+    def demo_keys(self) -> tuple[str, ...]:
+        """The demo sets it needs: its own, and the held-out one when it stops early."""
+        return (self.demos.key,) + ((self.held_out.key,) if self.held_out else ())
 
     def train_config(self, n_samples: int | None = None) -> TrainConfig:
         if self.epochs is None:
@@ -97,11 +104,13 @@ class StreamJob:
 
     def path(self, n_samples: int | None = None, root: Path | None = None) -> Path:
         return stream_path((self.demos.task.name, self.demos.key), self.choice, self.cfg,
-                           self.train_config(n_samples), root)
+                           self.train_config(n_samples), root,
+                           held_out=self.held_out.key if self.held_out else None)
 
     def to_dict(self) -> dict[str, Any]:
+        held = dict(held_out=self.held_out.key) if self.held_out else {}
         return dict(skill=self.choice.skill, frame=self.choice.frame, context=list(self.choice.context),
-                    cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs)
+                    cfg=self.cfg.to_dict(), train=self.train.to_dict(), epochs=self.epochs, **held)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,18 +204,23 @@ def make_plan(suite: Suite) -> Plan:
     cells, demo_jobs, stream_jobs = [], {}, {}
     for entry in suite.tasks:
         spec = task_spec(entry)
+        stop, held_out = suite.train.early_stop, None
+        if stop is not None:  # one held-out set per task entry, whatever the demo count
+            held_out = DemoJob(entry, stop.held_out, HELD_OUT_SEED)
+            demo_jobs.setdefault(held_out.key, held_out)
         for n in suite.demos:
             dj = DemoJob(entry, n, suite.demo_seed)
             demo_jobs.setdefault(dj.key, dj)
             for seed in suite.seeds:
-                train = TrainConfig(steps=suite.train.steps, batch=suite.train.batch, lr=suite.train.lr, seed=seed)
+                train = TrainConfig(steps=suite.train.steps, batch=suite.train.batch, lr=suite.train.lr, seed=seed,
+                                    **(dict(patience=stop.patience, check_every=stop.check_every) if stop else {}))
                 for method in suite.methods:
                     cfg = stream_config(suite, method)
                     skills = []
                     for choices in method_choices(spec, method):
                         jobs = []
                         for c in choices:
-                            job = StreamJob(dj, c, cfg, train, suite.train.epochs)
+                            job = StreamJob(dj, c, cfg, train, suite.train.epochs, held_out)
                             jobs.append(stream_jobs.setdefault(job.id, job))
                         skills.append(tuple(jobs))
                     # exclude_none: an unset option (dino_weights) keeps the keys it came after

@@ -24,12 +24,13 @@ from msgbench.compose.config import (
     default_steps,
 )
 from msgbench.compose.weights import WEIGHTINGS
+from msgbench.data.demos import HELD_OUT_DEMOS, HELD_OUT_SEED
 from msgbench.frames import FRAME_RULES
 from msgbench.policy.baselines import BASELINES
 from msgbench.policy.flow import STEPS
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
-from msgbench.policy.train import TrainConfig
+from msgbench.policy.train import EARLY_STOP_PATIENCE, TrainConfig
 from msgbench.suite import strict
 from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
 from msgbench.tasks.levels import LEVEL_SEP, UnknownLevelError, level_options
@@ -255,14 +256,35 @@ class TaskEntry(Strict):
         return v
 
 
+class EarlyStopOptions(Strict):
+    """Stop a stream once its held-out chunk error has not improved for ``patience`` steps
+    (checked every ``check_every``), on ``held_out`` demos recorded from ``HELD_OUT_SEED``
+    that no stream trains on; the best checked weights are kept. The defaults are the
+    measured ones (benchmarks/early_stop.py, docs/tuning.md "Early stopping")."""
+
+    patience: int = Field(EARLY_STOP_PATIENCE, ge=1)
+    check_every: int = Field(TRAIN.check_every, ge=1)
+    held_out: int = Field(HELD_OUT_DEMOS, ge=1, le=50, description="held-out demos per task")
+
+
 class TrainOptions(Strict):
-    """steps per stream, or a fixed number of epochs over each stream's samples (the same
-    for every demo count, as in the paper's data-scaling study)."""
+    """steps per stream (with early_stop, the most), or a fixed number of epochs over each
+    stream's samples (the same for every demo count, as in the paper's data-scaling study).
+    early_stop: true (the measured defaults), false, or its options."""
 
     steps: int = Field(TRAIN.steps, ge=1)
     epochs: float | None = Field(None, gt=0)
     batch: int = Field(TRAIN.batch, ge=1)
     lr: float = Field(TRAIN.lr, gt=0)
+    early_stop: EarlyStopOptions | None = None
+
+    @field_validator("early_stop", mode="before")
+    @classmethod
+    def _switch(cls, v: Any) -> Any:
+        """``true`` is the measured defaults, ``false`` the full budget."""
+        if v is True:
+            return {}
+        return None if v is False else v
 
 
 class ModelOptions(Strict):
@@ -416,4 +438,13 @@ class Suite(Strict):
                              f"seeds are skipped, up to {DEMO_TRIES} x {max(self.demos)} tried), which overlaps the "
                              f"{self.eval.split} seeds {elo}..{ehi - 1} it is evaluated on; use demo_seed <= "
                              f"{max(0, elo - DEMO_TRIES * max(self.demos))} or >= {ehi}")
+        stop = self.train.early_stop
+        if stop is not None:  # the held-out demos: seen by no stream and no evaluation
+            hlo, hhi = HELD_OUT_SEED, HELD_OUT_SEED + DEMO_TRIES * stop.held_out
+            for what, a, b in (("the demos' seeds", lo, hi), (f"the {self.eval.split} seeds", elo, ehi)):
+                if a < hhi and hlo < b:
+                    raise FieldError(("train", "early_stop", "held_out"),
+                                     f"{stop.held_out} held-out demos from seed {HELD_OUT_SEED} may use reset seeds "
+                                     f"{hlo}..{hhi - 1}, which overlaps {what} {a}..{b - 1}; hold out fewer demos "
+                                     "or move demo_seed")
         return self
