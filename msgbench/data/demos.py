@@ -83,10 +83,13 @@ class DemoSet:
 
 
 def demo_key(task: str, env_id: str, expert_version: int, seed: int, n: int,
-             env_kwargs: dict, variation: dict) -> str:
-    """Content key of a demo set: exactly the options that change it."""
+             env_kwargs: dict, variation: dict, style: str = "planner") -> str:
+    """Content key of a demo set: exactly the options that change it (the demo style only
+    when it is not the planner's, so the keys of before demo styles existed hold)."""
     payload = dict(format=FORMAT_VERSION, code=versions.DEMO_VERSION, task=task, env_id=env_id,
                    expert_version=expert_version, seed=seed, n=n, env_kwargs=env_kwargs, variation=variation)
+    if style != "planner":
+        payload["style"] = style
     return content_key(payload)
 
 

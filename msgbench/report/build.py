@@ -45,9 +45,16 @@ def markdown_table(df: pd.DataFrame, index: str = "") -> str:
 def _budget(s: Suite) -> str:
     t = s.train
     if t.epochs is not None:
-        return (f"{t.epochs:g} epochs per stream over its own samples, the same for every demo count "
-                f"(batch {t.batch})")
-    return f"{t.steps} optimiser steps per stream (batch {t.batch}), the same for every demo count"
+        budget = (f"{t.epochs:g} epochs per stream over its own samples, the same for every demo count "
+                  f"(batch {t.batch})")
+    else:
+        budget = f"{t.steps} optimiser steps per stream (batch {t.batch}), the same for every demo count"
+    if t.early_stop is not None:
+        e = t.early_stop
+        budget += (f", at most: a stream stops once its chunk error on {e.held_out} held-out demos has not "
+                   f"improved for {e.patience} steps (checked every {e.check_every}), keeping the best checked "
+                   "weights")
+    return budget
 
 
 Section = tuple[str, str, list[Path]]  # title, markdown body, figures
@@ -61,7 +68,7 @@ def _run_section(s: Suite, r: Results) -> Section:
     intro = (f"{s.description}\n\n" if s.description else "") + (
         f"- cells: {len(r.table)} ({st.get('done', 0)} done, {st.get('failed', 0)} failed, "
         f"{st.get('missing', 0)} missing); {n_ep} episodes in all\n"
-        f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))}; "
+        f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))} ({s.demo_style} style); "
         f"seeds: {', '.join(map(str, s.seeds))}; {s.eval.episodes} episodes per cell ({split})\n"
         f"- training: {_budget(s)}\n"
         "- success is ManiSkill's own `info[\"success\"]` at any step of the episode (success once; "

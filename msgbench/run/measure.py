@@ -133,7 +133,7 @@ class _Measurer:
         task = job.task.name
         stamps = [time.perf_counter()]
         dest = self.root / "demos" / f"{task}-{len(list(self.root.glob('demos/*')))}"
-        write_demo_set(task_spec(job.task), DEMOS, job.seed, dest,
+        write_demo_set(job.spec, DEMOS, job.seed, dest,
                        progress=lambda done, n: stamps.append(time.perf_counter()))
         one = stamps[-1] - stamps[-2]
         return load_demo_set(dest), max(0.0, stamps[1] - stamps[0] - one), one

@@ -72,7 +72,7 @@ def run_demo_job(job: DemoJob, threads: int = 1) -> Files:
     """Record the demo set (ManiSkill physics) and return its folder's files."""
     _threads(threads)
     with tempfile.TemporaryDirectory(prefix="msgbench-demos-") as root:
-        ds = get_demos(task_spec(job.task), job.n, job.seed, root=Path(root))
+        ds = get_demos(job.spec, job.n, job.seed, root=Path(root))
         return read_folder(ds.path)
 
 

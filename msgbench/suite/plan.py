@@ -58,12 +58,18 @@ class DemoJob:
     task: TaskEntry
     n: int
     seed: int
+    style: str = "planner"  # the demo style (tasks.motion.DEMO_STYLES)
+
+    @property
+    def spec(self) -> TaskSpec:
+        """The task as its demos are recorded: the entry's level and env kwargs, this style."""
+        return dataclasses.replace(task_spec(self.task), demo_style=self.style)
 
     @cached_property
     def key(self) -> str:
-        spec = task_spec(self.task)
+        spec = self.spec
         return demo_key(spec.name, spec.env_id, spec.expert_version, self.seed, self.n,
-                        dict(spec.env_kwargs), dict(spec.variation))
+                        dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
 
     def path(self, root: Path | None = None) -> Path:
         return (root or cache_root()) / "demos" / self.task.name / self.key
@@ -206,10 +212,10 @@ def make_plan(suite: Suite) -> Plan:
         spec = task_spec(entry)
         stop, held_out = suite.train.early_stop, None
         if stop is not None:  # one held-out set per task entry, whatever the demo count
-            held_out = DemoJob(entry, stop.held_out, HELD_OUT_SEED)
+            held_out = DemoJob(entry, stop.held_out, HELD_OUT_SEED, suite.demo_style)
             demo_jobs.setdefault(held_out.key, held_out)
         for n in suite.demos:
-            dj = DemoJob(entry, n, suite.demo_seed)
+            dj = DemoJob(entry, n, suite.demo_seed, suite.demo_style)
             demo_jobs.setdefault(dj.key, dj)
             for seed in suite.seeds:
                 train = TrainConfig(steps=suite.train.steps, batch=suite.train.batch, lr=suite.train.lr, seed=seed,

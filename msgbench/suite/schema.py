@@ -34,6 +34,7 @@ from msgbench.policy.train import EARLY_STOP_PATIENCE, TrainConfig
 from msgbench.suite import strict
 from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
 from msgbench.tasks.levels import LEVEL_SEP, UnknownLevelError, level_options
+from msgbench.tasks.motion import DEMO_STYLES
 from msgbench.tasks.registry import UnknownTaskError, get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, VAL_SEED_START, RolloutConfig
 from msgbench.tasks.variation import Variation
@@ -352,6 +353,9 @@ class Suite(Strict):
     demos: list[int] = Field(min_length=1)
     seeds: list[int] = Field([0], min_length=1)
     demo_seed: int = Field(0, ge=0, description="first reset seed of the demos")
+    demo_style: Literal[DEMO_STYLES] = Field(  # type: ignore[valid-type]
+        "planner", description="planner: straight to target-relative poses after a grasp; waypoints: a lift "
+        "attached to the grasped object first, as RLBench's waypoints (docs/tasks.md)")
     methods: list[Method] = Field(min_length=1)
     train: TrainOptions = TrainOptions()
     model: ModelOptions = ModelOptions()

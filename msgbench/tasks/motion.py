@@ -15,6 +15,11 @@ import torch
 
 import msgbench.geometry as g
 
+# planner: straight to target-relative poses after a grasp (ManiSkill's planner solutions);
+# waypoints: a lift attached to the grasped object first, as RLBench's task waypoints
+DEMO_STYLES = ("planner", "waypoints")
+# RLBench's lifts after the grasp: 20 cm (stack_blocks), 21 (insert_onto_square_peg), 18 (plug_charger)
+WAYPOINT_LIFT = 0.2
 GRIPPER_OPEN = 1.0
 GRIPPER_CLOSED = -1.0
 DTYPE = torch.float64
@@ -37,10 +42,15 @@ class Motion:
         env: a gym env made by :func:`msgbench.tasks.env.make_env` and reset.
         on_step: called after every env step with this Motion (the demo recorder).
         max_steps: the step budget; a step beyond it raises ExpertBudgetExceeded.
+        style: the demo style (:data:`DEMO_STYLES`), read by :meth:`source_lift`.
     """
 
-    def __init__(self, env, on_step: Callable[[Motion], None] | None = None, max_steps: int = 10_000):
+    def __init__(self, env, on_step: Callable[[Motion], None] | None = None, max_steps: int = 10_000,
+                 style: str = "planner"):
+        if style not in DEMO_STYLES:
+            raise ValueError(f"unknown demo style {style!r}; allowed: {', '.join(DEMO_STYLES)}")
         self.env = env
+        self.style = style
         self.unwrapped = env.unwrapped
         self.agent = self.unwrapped.agent
         self.on_step = on_step
@@ -136,6 +146,14 @@ class Motion:
         self.move_to(g.compose(grasp, back))
         self.move_to(grasp, lin_speed=0.006, settle=2)
         self.set_gripper(GRIPPER_CLOSED, steps=close_steps)
+
+    def source_lift(self, planner: float = 0.0, *, settle: int = 0) -> None:
+        """The move after a grasp, before any target-relative pose: straight up from the
+        grasp, a pose fixed in the grasped object's frame at the grasp. ``planner`` metres
+        in the planner style (0: none), :data:`WAYPOINT_LIFT` in the waypoint style."""
+        height = WAYPOINT_LIFT if self.style == "waypoints" else planner
+        if height > 0:
+            self.move_by((0.0, 0.0, height), settle=settle)
 
     def next_skill(self) -> None:
         """Start the next skill: the following steps carry the next skill id."""

@@ -80,7 +80,7 @@ def record_demos(spec: TaskSpec, n: int, seed: int, out_dir: Path, *, max_tries:
                 )
             env.reset(seed=s)
             log = _StepLog(spec, env)
-            m = Motion(env, on_step=log.on_step, max_steps=spec.max_episode_steps)
+            m = Motion(env, on_step=log.on_step, max_steps=spec.max_episode_steps, style=spec.demo_style)
             try:
                 spec.expert(m)
             except ExpertBudgetExceeded:
@@ -105,7 +105,7 @@ def record_demos(spec: TaskSpec, n: int, seed: int, out_dir: Path, *, max_tries:
         env.close()
 
     write_msgbench_groups(out_dir / H5_NAME, kept)
-    return dict(task=spec.name, env_id=spec.env_id, expert_version=spec.expert_version,
+    return dict(task=spec.name, env_id=spec.env_id, expert_version=spec.expert_version, demo_style=spec.demo_style,
                 seeds=[d["seed"] for d in kept], tried=tried, n=n,
                 success_rate=len(kept) / len(tried), skills=[s.name for s in spec.skills])
 
@@ -124,7 +124,7 @@ def get_demos(spec: TaskSpec, n: int, seed: int = 0, *, root: Path | None = None
     A corrupt entry raises DemoFileError rather than being reused or silently replaced.
     """
     key = demo_key(spec.name, spec.env_id, spec.expert_version, seed, n,
-                   dict(spec.env_kwargs), dict(spec.variation))
+                   dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
     dest = (root or cache_root()) / "demos" / spec.name / key
     if not dest.exists():
         write_demo_set(spec, n, seed, dest, progress=progress)

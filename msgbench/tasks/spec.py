@@ -50,6 +50,10 @@ class TaskSpec:
         skills: the skills in order, each with its stream frames.
         expert: the scripted expert.
         expert_version: bump when the expert changes; part of the demo cache key.
+        demo_style: how the expert moves (``motion.DEMO_STYLES``): "planner", straight to
+            target-relative poses after a grasp, or "waypoints", through a lift attached to
+            the grasped object first, as RLBench's task waypoints (docs/tasks.md); part of
+            the demo cache key when not "planner".
         env_kwargs: extra ``gym.make`` kwargs (``robot_uids="panda"`` is always set).
         variation: default variation options (for example ``spawn_scale``).
         description: one line for ``msgbench list tasks``.
@@ -75,6 +79,7 @@ class TaskSpec:
     skills: tuple[Skill, ...]
     expert: Expert
     expert_version: int = 1
+    demo_style: str = "planner"
     env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     variation: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     description: str = ""

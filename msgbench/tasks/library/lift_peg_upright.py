@@ -29,7 +29,7 @@ def expert(m: Motion) -> None:
     grasp = grasp_pose(m, u.peg, approaching=approach, center=m.pose("peg")[0, :3].numpy())
     m.grasp(grasp)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.04))  # off the table before turning
+    m.source_lift(0.04)  # off the table before turning
     # Pitch the hand back by 90 degrees about world y, so the peg turns vertical (pitching
     # forward would need joint 6 past its limit), while carrying it towards the robot, where
     # the backward-pointing hand is within reach, high enough for the peg to clear the table.

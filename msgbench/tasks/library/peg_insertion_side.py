@@ -38,7 +38,7 @@ def expert(m: Motion) -> None:
     m.move_to(grasp, lin_speed=0.006, settle=2)
     m.set_gripper(GRIPPER_CLOSED, steps=8)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so carry_target aims true
+    m.source_lift(0.05, settle=3)  # lift clear of the table; settle so carry_target aims true
     # Pre-insert: the peg on the hole axis, its head 1 cm short of the box face.
     goal = world_pose(u.goal_pose)  # peg pose with its head at the hole centre
     pre = g.compose(goal, _along_x(-(half_length + 0.01)))

@@ -14,6 +14,7 @@ def expert(m: Motion) -> None:
     grasp = grasp_pose(m, u.cube)
     m.grasp(grasp)
     m.next_skill()
+    m.source_lift()  # the planner style carries straight to the goal
     goal = m.pose("goal_site")
     target = m.target.clone()
     target[:, :3] = goal[:, :3]

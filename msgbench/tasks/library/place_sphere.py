@@ -19,7 +19,7 @@ def expert(m: Motion) -> None:
     grasp = grasp_pose(m, u.obj)
     m.grasp(grasp)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.05))  # lift clear of the bin walls (top at z = 0.015)
+    m.source_lift(0.05)  # lift clear of the bin walls (top at z = 0.015)
     for settle in (3, 2):  # carry, then re-aim on the settled sphere position
         over = m.pose("bin")[:, :3] + torch.tensor([0.0, 0.0, RELEASE_Z], dtype=torch.float64)
         target = m.target.clone()

@@ -39,7 +39,7 @@ def expert(m: Motion) -> None:
     m.move_to(grasp, lin_speed=0.006, settle=2)
     m.set_gripper(GRIPPER_CLOSED, steps=8)
     m.next_skill()
-    m.move_by((0.0, 0.0, 0.05), settle=3)  # lift clear of the table; settle so carry_target aims true
+    m.source_lift(0.05, settle=3)  # lift clear of the table; settle so carry_target aims true
     goal = world_pose(u.goal_pose)  # the charger's pose when plugged in
     # Pre-insert 5 cm out on the slot axis, then 2.5 cm out (prong tips ~1 cm short of the
     # face), re-aiming from the charger's actual pose each time.

@@ -19,7 +19,7 @@ def expert(m: Motion) -> None:
     m.grasp(grasp)
     m.next_skill()
     # Lift clear of cube B's top (z = 0.04), then carry over it.
-    m.move_by((0.0, 0.0, 0.06))
+    m.source_lift(0.06)
     # Where cube A must go, applied to the TCP as an offset (the grasp may sit off-centre).
     above = m.pose("cubeB")[:, :3] + torch.tensor([0.0, 0.0, SIDE + 0.03], dtype=torch.float64)
     target = m.target.clone()
