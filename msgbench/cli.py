@@ -63,12 +63,15 @@ def _print_json(value) -> None:
 
 @list_app.command("tasks")
 def list_tasks(json_out: bool = JSON_LIST) -> None:
-    """The registered tasks: env id, step budget, objects and each skill's stream frames.
+    """The registered tasks: env id, step budget, objects, each skill's stream frames and
+    the variation levels (a suite names one as ``PickCube@wide``).
 
-    With --json: a list of {task, env_id, max_steps, objects, skills: [{name, stream_frames}]}.
+    With --json: a list of {task, env_id, max_steps, objects, skills: [{name, stream_frames}],
+    levels: {name: variation options}}.
     """
     from rich.table import Table
 
+    from msgbench.tasks.levels import task_levels
     from msgbench.tasks.registry import all_tasks
     from msgbench.term import make_console
 
@@ -76,15 +79,17 @@ def list_tasks(json_out: bool = JSON_LIST) -> None:
     if json_out:
         _print_json([dict(task=spec.name, env_id=spec.env_id, max_steps=int(spec.max_episode_steps),
                           objects=list(spec.objects),
-                          skills=[dict(name=s.name, stream_frames=list(s.stream_frames)) for s in spec.skills])
+                          skills=[dict(name=s.name, stream_frames=list(s.stream_frames)) for s in spec.skills],
+                          levels=task_levels(spec.name))
                      for spec in specs])
         return
     table = Table(title="msgbench tasks")
-    for col in ("task", "env id", "max steps", "objects", "skills (stream frames, source first)"):
+    for col in ("task", "env id", "max steps", "objects", "skills (stream frames, source first)", "levels"):
         table.add_column(col, overflow="fold")
     for spec in specs:
         skills = "; ".join(f"{s.name}: {', '.join(s.stream_frames)}" for s in spec.skills)
-        table.add_row(spec.name, spec.env_id, str(spec.max_episode_steps), ", ".join(spec.objects), skills)
+        table.add_row(spec.name, spec.env_id, str(spec.max_episode_steps), ", ".join(spec.objects), skills,
+                      ", ".join(task_levels(spec.name)))
     make_console().print(table)
 
 
