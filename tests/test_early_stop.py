@@ -64,10 +64,10 @@ def test_a_stopped_training_is_the_rule_the_benchmark_replays(samples):
         states[step] = {k: v.clone() for k, v in ema.state_dict().items()}
 
     _train(train, steps=150, check_every=10, held_out=held, on_check=keep)
-    for patience in (10, 20, 40, 1000):
-        stopped = _train(train, steps=150, check_every=10, patience=patience, held_out=held)
-        steps, best = es.stop_at(curve, patience, 150)
-        assert (stopped.fit_record.steps, stopped.fit_record.best_step) == (steps, best), patience
+    for patience, delta in ((10, 0.0), (20, 0.0), (40, 0.0), (1000, 0.0), (20, 0.02), (30, 0.1)):
+        stopped = _train(train, steps=150, check_every=10, patience=patience, min_delta=delta, held_out=held)
+        steps, best = es.stop_at(curve, patience, 150, delta)
+        assert (stopped.fit_record.steps, stopped.fit_record.best_step) == (steps, best), (patience, delta)
         assert all(torch.equal(stopped.state_dict()[k], v) for k, v in states[best].items())
         assert stopped.fit_record.held_out_error == dict(curve)[best]
 
@@ -78,6 +78,7 @@ def test_stop_at_stops_a_patience_past_the_best_check():
     assert es.stop_at(curve, 100, 700) == (300, 200)
     assert es.stop_at(curve, 200, 700) == (400, 200)
     assert es.stop_at(curve, 300, 700) == (700, 500)  # the budget ends it
+    assert es.stop_at(curve, 300, 700, 0.05) == (500, 200)  # 3.9 is not 5% under 4.0
     assert es.stop_at(curve, 1000, 700) == (700, 500)
 
 
@@ -86,14 +87,16 @@ def test_patience_without_held_out_demos_is_refused(samples):
         _train(samples[0], steps=10, patience=5)
     with pytest.raises(ValueError, match="patience and check_every"):
         TrainConfig(patience=0)
+    with pytest.raises(ValueError, match="min_delta"):
+        TrainConfig(patience=5, min_delta=1.0)
 
 
 def test_full_budget_training_options_key_as_before():
     """Keys of streams trained before early stopping existed stay valid."""
     assert set(TrainConfig().to_dict()) == {"steps", "batch", "lr", "weight_decay", "warmup", "ema", "seed",
                                             "progress_weight", "logvar_weight", "rotation_weight", "schedule"}
-    on = TrainConfig(patience=300, check_every=50).to_dict()
-    assert (on["patience"], on["check_every"]) == (300, 50)
+    on = TrainConfig(patience=300, check_every=50, min_delta=0.02).to_dict()
+    assert (on["patience"], on["check_every"], on["min_delta"]) == (300, 50, 0.02)
 
 
 SUITE = """name: es
@@ -113,7 +116,7 @@ def _plan(tmp_path, extra: str = ""):
 def test_early_stop_plans_one_held_out_set_per_task_and_keys_its_streams(tmp_path):
     full = _plan(tmp_path)
     on = _plan(tmp_path, "train: {early_stop: true}\n")
-    tuned = _plan(tmp_path, "train: {early_stop: {patience: 300}}\n")
+    tuned = _plan(tmp_path, "train: {early_stop: {patience: 301}}\n")
     off = _plan(tmp_path, "train: {early_stop: false}\n")
     assert set(off.stream_jobs) == set(full.stream_jobs) and set(off.demo_jobs) == set(full.demo_jobs)
     held = [j for j in on.demo_jobs.values() if j.seed == HELD_OUT_SEED]
@@ -135,18 +138,24 @@ def test_held_out_seeds_that_meet_the_demo_seeds_are_refused(tmp_path):
         _plan(tmp_path, "train: {early_stop: {patience: 0}}\n")
 
 
-def test_the_summary_picks_the_smallest_patience_that_keeps_success(tmp_path, capsys):
+def test_the_summary_pairs_each_rule_with_the_full_budget(capsys):
     es = load_benchmark("early_stop")
     full = [1] * 14 + [0] * 6
+    curve = [[100, 3.0], [200, 2.0], [300, 1.99], [400, 1.98]]
 
-    def row(task, wins_200, wins_500):
-        return dict(task=task, budget=2000, full=full, patience={
-            "200": dict(steps=[800, 900], kept=[600, 700], success=wins_200),
-            "500": dict(steps=[1500, 1400], kept=[1000, 900], success=wins_500)})
+    def row(task, wins):
+        return dict(task=task, budget=400, full=full, curves=[dict(skill=0, frame="obj", curve=curve)],
+                    rules={"100:0.02": dict(steps=[300], kept=[200], success=wins)})
 
-    rows = [row("A", [0] * 20, full), row("B", full, full)]
-    assert es.summarise(rows) == 500  # 200 loses every episode of A: outside the full budget's interval
+    es.summarise([row("A", [0] * 20), row("B", full)])
     out = capsys.readouterr().out
-    assert "fails the rule" in out and "chosen patience: 500" in out
-    assert es.summarise([row("A", full, full)]) == 200
-    json.dumps(rows)  # the rows are what --out holds
+    assert "100:0.02" in out and "outside a task's interval" in out  # A lost every episode
+    es.summarise([row("A", full)])
+    assert "+0.00 [+0.00, +0.00]; inside every task's interval" in capsys.readouterr().out
+    assert es.rule_stops(row("A", full), (100, 0.02)) == [(300, 200)]  # 1.99 is not 2% under 2.0
+    assert es.rule_stops(row("A", full), (100, 0.0)) == [(400, 400)]
+    es.print_rules([row("A", full)], [(100, 0.02)])
+    assert "25%" in capsys.readouterr().out  # 100 of 400 steps saved
+    with pytest.raises(Exception, match="PATIENCE:MIN_DELTA"):
+        es.parse_rule("300")
+    json.dumps(row("A", full))  # the rows are what --out holds

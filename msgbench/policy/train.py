@@ -26,7 +26,8 @@ from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
 SCHEDULES = ("cosine", "constant")
-EARLY_STOP_PATIENCE = 500  # steps; provisional until benchmarks/early_stop.py has measured it
+EARLY_STOP_PATIENCE = 300  # steps; provisional until benchmarks/early_stop.py has measured it
+EARLY_STOP_MIN_DELTA = 0.02  # provisional, as the patience
 
 
 class TrainingError(RuntimeError):
@@ -38,8 +39,8 @@ class TrainConfig:
     """steps: optimiser steps (with ``patience``, the most); batch: samples per step; ema:
     EMA decay of the weights; schedule: the learning rate after warm-up, "cosine" (to 0
     at ``steps``) or "constant"; patience: stop once the held-out chunk error, checked
-    every ``check_every`` steps, has not improved for this many steps, and keep the best
-    checked weights (None: train every step)."""
+    every ``check_every`` steps, has not improved on the best by the fraction ``min_delta``
+    for this many steps, and keep the best checked weights (None: train every step)."""
 
     steps: int = 2000  # chosen by benchmarks/learning_curve.py (docs/tuning.md, "Training budget")
     batch: int = 128
@@ -54,6 +55,7 @@ class TrainConfig:
     schedule: str = "cosine"
     patience: int | None = None
     check_every: int = 100
+    min_delta: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1:
@@ -64,13 +66,15 @@ class TrainConfig:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         if self.patience is not None and (self.patience < 1 or self.check_every < 1):
             raise ValueError(f"patience and check_every must be >= 1, got {self.patience}, {self.check_every}")
+        if not 0 <= self.min_delta < 1:
+            raise ValueError(f"min_delta must be in [0, 1), got {self.min_delta}")
 
     def to_dict(self) -> dict[str, Any]:
         """The options as keys hold them: the early-stop ones only when it is on, so the
         keys of full-budget streams stay as they were before early stopping existed."""
         out = dataclasses.asdict(self)
         if self.patience is None:
-            del out["patience"], out["check_every"]
+            del out["patience"], out["check_every"], out["min_delta"]
         return out
 
 
@@ -180,7 +184,7 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
         if progress is not None:
             progress(step + 1, float(loss.detach()))
         if held_out is not None and ((step + 1) % train.check_every == 0 or step + 1 == train.steps):
-            if best.check(step + 1, ema, held_out, on_check, keep=train.patience is not None):
+            if best.check(step + 1, ema, held_out, on_check, train.min_delta, keep=train.patience is not None):
                 if train.patience is not None and step + 1 - best.step >= train.patience:
                     break
     if train.patience is not None:
@@ -196,12 +200,13 @@ class _Best:
     def __init__(self) -> None:
         self.step, self.error, self.state = 0, math.inf, None
 
-    def check(self, step: int, ema: StreamModel, held_out: StreamSamples, on_check, keep: bool) -> bool:
-        """Check the EMA at ``step``; True when it did not improve on the best."""
+    def check(self, step: int, ema: StreamModel, held_out: StreamSamples, on_check, min_delta: float,
+              keep: bool) -> bool:
+        """Check the EMA at ``step``; True when it did not improve on the best by ``min_delta``."""
         error = held_out_error(ema, held_out)  # no dropout or batch norm: the mode does not matter
         if on_check is not None:
             on_check(step, error, ema)
-        if error < self.error:
+        if error < self.error * (1 - min_delta):
             self.step, self.error = step, error
             if keep:
                 self.state = copy.deepcopy(ema.state_dict())

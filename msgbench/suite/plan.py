@@ -218,8 +218,10 @@ def make_plan(suite: Suite) -> Plan:
             dj = DemoJob(entry, n, suite.demo_seed, suite.demo_style)
             demo_jobs.setdefault(dj.key, dj)
             for seed in suite.seeds:
+                stopping = {} if stop is None else dict(patience=stop.patience, check_every=stop.check_every,
+                                                        min_delta=stop.min_delta)
                 train = TrainConfig(steps=suite.train.steps, batch=suite.train.batch, lr=suite.train.lr, seed=seed,
-                                    **(dict(patience=stop.patience, check_every=stop.check_every) if stop else {}))
+                                    **stopping)
                 for method in suite.methods:
                     cfg = stream_config(suite, method)
                     skills = []

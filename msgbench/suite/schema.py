@@ -30,7 +30,7 @@ from msgbench.policy.baselines import BASELINES
 from msgbench.policy.flow import STEPS
 from msgbench.policy.priors import PRIORS, PriorConfig
 from msgbench.policy.stream import StreamConfig
-from msgbench.policy.train import EARLY_STOP_PATIENCE, TrainConfig
+from msgbench.policy.train import EARLY_STOP_MIN_DELTA, EARLY_STOP_PATIENCE, TrainConfig
 from msgbench.suite import strict
 from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
 from msgbench.tasks.levels import LEVEL_SEP, UnknownLevelError, level_options
@@ -259,12 +259,14 @@ class TaskEntry(Strict):
 
 class EarlyStopOptions(Strict):
     """Stop a stream once its held-out chunk error has not improved for ``patience`` steps
-    (checked every ``check_every``), on ``held_out`` demos recorded from ``HELD_OUT_SEED``
+    by ``min_delta`` of the best (checked every ``check_every``), on ``held_out`` demos recorded from ``HELD_OUT_SEED``
     that no stream trains on; the best checked weights are kept. The defaults are the
     measured ones (benchmarks/early_stop.py, docs/tuning.md "Early stopping")."""
 
     patience: int = Field(EARLY_STOP_PATIENCE, ge=1)
     check_every: int = Field(TRAIN.check_every, ge=1)
+    min_delta: float = Field(EARLY_STOP_MIN_DELTA, ge=0, lt=1, description="the fraction of the best error "
+                             "an improvement must take off")
     held_out: int = Field(HELD_OUT_DEMOS, ge=1, le=50, description="held-out demos per task")
 
 
