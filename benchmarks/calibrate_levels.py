@@ -1,8 +1,15 @@
 """Choose each task's variation level on the object-frame baseline, on validation seeds (not a test).
 
-    msgbench run suites/calibrate_levels.yaml      # the baseline at every level (hours; resumable)
+    python benchmarks/calibrate_levels.py --next   # the levels the rule still needs, as a run command
+    msgbench run suites/calibrate_levels.yaml --tasks ...   # that command (resumable)
     python benchmarks/calibrate_levels.py [suites/calibrate_levels.yaml] [--results results] \
         [--out docs/tuning/variation.json]
+
+The rule reads a task's levels in order and stops at the first one in the band, so a
+level is worth running only once every level before it is above the band: ``--next``
+prints the run of exactly those (a task's first level not yet measured, where every
+level before it is measured and above the band). Run, then ``--next`` again, until it
+says nothing is left; the whole suite is at most the union of these runs.
 
 Reads the suite's results (``msgbench.results.collect_table``; it runs nothing) and picks
 per task the first level, in ``msgbench.tasks.levels.LEVEL_ORDER`` (default < wide <
@@ -82,6 +89,19 @@ def choose(levels: dict[str, dict], band: tuple[float, float] = BAND) -> tuple[s
     return "none", f"{why}: {measured}"
 
 
+def needed_levels(levels: dict[str, dict], band: tuple[float, float] = BAND) -> list[str]:
+    """The levels of one task the rule still needs: its first level not yet complete, when
+    every level before it is complete and above the band (the rule stops at a level in the
+    band, and a level below it means no later level is easier)."""
+    lo, hi = band
+    for name, s in levels.items():
+        if s["cells_done"] < s["cells"] or s["success"] is None:
+            return [name]
+        if s["success"] <= hi:
+            return []
+    return []
+
+
 def select_levels(table, methods: dict[str, Method], label: str, tasks: list[tuple[str, str]],
                   band: tuple[float, float] = BAND) -> dict[str, dict]:
     """Per task: its levels' object-frame success (in level order) and the chosen level.
@@ -111,6 +131,8 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=Path("results"))
     parser.add_argument("--method", default=None, help="the object-frame method's label (default: the suite's one)")
     parser.add_argument("--out", type=Path, default=Path("docs/tuning/variation.json"))
+    parser.add_argument("--next", action="store_true", help="print the run of the levels the rule still needs, "
+                        "write nothing")
     args = parser.parse_args()
     try:
         suite = load_suite(args.suite)
@@ -132,6 +154,12 @@ def main() -> None:
         chosen = select_levels(table, methods, label, [(t.name, t.level) for t in suite.tasks])
     except NotTheBaseline as e:
         sys.exit(f"error: {e}")
+    if args.next:
+        todo = [t if lv == "default" else f"{t}@{lv}" for t, r in chosen.items()
+                for lv in needed_levels(r["levels"])]
+        print(f"msgbench run {args.suite} --tasks {','.join(todo)}" if todo
+              else "nothing left: every task's level is decided; write the file without --next")
+        return
     seeds = sorted({s for c in plan.cells for s in c.eval_seeds})
     prov = provenance()
     out = dict(suite=str(args.suite), name=suite.name, commit=prov.get("git", {}).get("commit"),

@@ -1,11 +1,12 @@
-# Variation levels (msgbench/tasks/levels.py): the object-frame baseline alone at every level
+# Variation levels (msgbench/tasks/levels.py): the object-frame baseline alone at the levels
 # of the six tasks of Tab. I, on validation seeds. A level applies to the demos and to the
 # evaluation. `python benchmarks/calibrate_levels.py` then picks per task the first level whose
-# object-frame success lies in [0.3, 0.7] and writes docs/tuning/variation.json.
+# object-frame success lies in [0.3, 0.7] and writes docs/tuning/variation.json; with --next
+# it prints the run of only the levels the rule still needs (run it, then --next again).
 name: calibrate_levels
 description: >-
-  Variation levels: the object-frame baseline alone, 10 demos, 3 training seeds, 30 validation
-  episodes a cell, every level of OpenDrawer, TurnTap, PickCube, StackCube, PegInsertionSide and
+  Variation levels: the object-frame baseline alone, 10 demos, 1 training seed, 30 validation
+  episodes a cell, the levels of OpenDrawer, TurnTap, PickCube, StackCube, PegInsertionSide and
   PlugCharger; benchmarks/calibrate_levels.py picks each task's level.
 tasks:
   - OpenDrawer                  # PickCube@wide is short for {name: PickCube, level: wide}
@@ -25,7 +26,7 @@ tasks:
   - PlugCharger@wide
   - PlugCharger@wider
 demos: [10]
-seeds: [0, 1, 2]
+seeds: [0]  # one seed a level: a cell of 30 episodes (about 4 minutes of training a skill)
 methods:
   - {baseline: object_frame, name: object frame}
 eval:

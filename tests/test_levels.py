@@ -217,8 +217,8 @@ def test_a_worker_keeps_the_envs_of_each_level_apart(monkeypatch):
     assert pool.get(default, 2, False, None, {}) is first
 
 
-def _run_calibrate(monkeypatch, capsys, *args: str) -> tuple[int, str]:
-    """benchmarks/calibrate_levels.py's main() with these arguments: (exit status, stderr)."""
+def _run_calibrate(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
+    """benchmarks/calibrate_levels.py's main() with these arguments: (exit status, stderr, stdout)."""
     import sys
 
     script = _calibrate()
@@ -230,7 +230,8 @@ def _run_calibrate(monkeypatch, capsys, *args: str) -> tuple[int, str]:
         code = 0 if e.code in (None, 0) else 1
         if isinstance(e.code, str):
             print(e.code, file=sys.stderr)
-    return code, capsys.readouterr().err
+    captured = capsys.readouterr()
+    return code, captured.err, captured.out
 
 
 def test_the_calibration_script_writes_the_chosen_levels(tmp_path, monkeypatch, capsys):
@@ -245,21 +246,45 @@ def test_the_calibration_script_writes_the_chosen_levels(tmp_path, monkeypatch, 
                      skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
         write_cell(tmp_path / "results" / plan.suite.name, cell, dict(episodes=rows), 1.0)
     out = tmp_path / "variation.json"
-    code, err = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
-                           "--out", str(out))
+    code, err, _ = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
+                                  "--out", str(out))
     assert code == 0, err
     got = json.loads(out.read_text())
     assert got["method"] == "object frame" and got["split"] == "val" and got["band"] == [0.3, 0.7]
     assert got["seeds"] == [5000, 5029] and "commit" in got
     assert {t: r["chosen"] for t, r in got["tasks"].items()} == {t: "wide" for t in got["tasks"]}
     wide = got["tasks"]["PickCube"]["levels"]["wide"]
-    assert wide["options"] == level_options("PickCube", "wide") and wide["episodes"] == 90
+    assert wide["options"] == level_options("PickCube", "wide") and wide["episodes"] == 30 * len(plan.suite.seeds)
     assert wide["ci95"][0] < 0.5 < wide["ci95"][1]
-    code, err = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
-                           "--out", str(out), "--method", "global")
+    code, err, _ = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
+                                  "--out", str(out), "--method", "global")
     assert code != 0 and "reads the object-frame baseline only" in err
 
 
 def test_the_calibration_script_refuses_the_evaluation_seeds(monkeypatch, capsys):
-    code, err = _run_calibrate(monkeypatch, capsys, str(ROOT / "suites" / "smoke.yaml"))
+    code, err, _ = _run_calibrate(monkeypatch, capsys, str(ROOT / "suites" / "smoke.yaml"))
     assert code != 0 and "smoke.yaml: eval.split is 'test'" in err
+
+
+def test_the_calibration_script_names_the_levels_still_needed(tmp_path, monkeypatch, capsys):
+    """--next: a task's first unmeasured level once every level before it is above the
+    band; nothing for a task decided (in the band) or beyond help (below it)."""
+    from msgbench.run.results import write_cell
+
+    suite_file = ROOT / "suites" / "calibrate_levels.yaml"
+    plan = make_plan(load_suite(suite_file))
+    measured = {("PickCube", "default"): 1.0, ("PickCube", "wide"): 0.9, ("StackCube", "default"): 0.5,
+                ("PegInsertionSide", "default"): 0.1, ("TurnTap", "default"): 1.0, ("OpenDrawer", "default"): 1.0}
+    for cell in plan.cells:
+        rate = measured.get((cell.task.name, cell.task.level))
+        if rate is None:
+            continue
+        wins = round(rate * len(cell.eval_seeds))
+        rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
+        write_cell(tmp_path / "results" / plan.suite.name, cell, dict(episodes=rows), 1.0)
+    code, err, out = _run_calibrate(monkeypatch, capsys, str(suite_file), "--results", str(tmp_path / "results"),
+                                    "--next")
+    assert code == 0, err
+    assert out.strip() == (f"msgbench run {suite_file} --tasks OpenDrawer@wide,TurnTap@wide,PickCube@wider,"
+                           "PlugCharger")
