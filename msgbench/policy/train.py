@@ -26,8 +26,8 @@ from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
 SCHEDULES = ("cosine", "constant")
-EARLY_STOP_PATIENCE = 300  # steps; provisional until benchmarks/early_stop.py has measured it
-EARLY_STOP_MIN_DELTA = 0.02  # provisional, as the patience
+EARLY_STOP_PATIENCE = 500  # steps; benchmarks/early_stop.py on PickCube and StackCube (docs/tuning.md)
+EARLY_STOP_MIN_DELTA = 0.01  # the same measurement; 0.02 at patience 200 lost success
 
 
 class TrainingError(RuntimeError):
