@@ -3,6 +3,8 @@ grasped object on a pose attached to it before any target-relative move, as RLBe
 task waypoints do. The planner style keeps every key; the waypoint style is its own demo
 set, and its demos succeed in ManiSkill."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -39,6 +41,39 @@ def test_the_planner_style_keeps_every_key_and_the_waypoint_style_changes_them(t
     assert next(iter(waypoints.demo_jobs.values())).spec.demo_style == "waypoints"
 
 
+def test_a_task_without_a_lift_keeps_the_planners_demos_in_the_waypoint_style(tmp_path):
+    """OpenDrawer's expert has no grasped object to lift: its waypoint demos, streams and
+    cells are the planner's (one training serves both tables); PickCube's are its own."""
+    def plan(style: str):
+        path = tmp_path / f"{style}.yaml"
+        path.write_text("name: both\ntasks: [OpenDrawer, PickCube]\ndemos: [3]\nmethods: [object_frame]\n"
+                        f"demo_style: {style}\n")
+        return make_plan(load_suite(path))
+
+    planner, waypoints = plan("planner"), plan("waypoints")
+    for task, same in (("OpenDrawer", True), ("PickCube", False)):
+        keys = [{k for k, j in p.demo_jobs.items() if j.task.name == task} for p in (planner, waypoints)]
+        cells = [{c.key for c in p.cells if c.task.name == task} for p in (planner, waypoints)]
+        assert (keys[0] == keys[1]) is same and (cells[0] == cells[1]) is same
+        assert keys[0].isdisjoint(keys[1]) is not same
+    od = next(j for j in waypoints.demo_jobs.values() if j.task.name == "OpenDrawer")
+    assert od.style == "waypoints" and od.spec.demo_style == "planner"
+
+
+def test_the_tasks_with_a_source_lift_are_the_ones_with_both_styles():
+    """A task has the waypoint style exactly where its expert says where the lift goes."""
+    import inspect
+
+    from msgbench.tasks.motion import DEMO_STYLES
+    from msgbench.tasks.registry import all_tasks
+
+    for name, spec in all_tasks().items():
+        lifts = "source_lift(" in inspect.getsource(inspect.getmodule(spec.expert))
+        assert spec.demo_styles == (DEMO_STYLES if lifts else ("planner",)), name
+    with pytest.raises(ValueError, match="OpenDrawer has no demo style 'waypoints'"):
+        dataclasses.replace(all_tasks()["OpenDrawer"], demo_style="waypoints")
+
+
 def test_an_unknown_style_names_the_field_and_the_styles(tmp_path):
     with pytest.raises(SuiteError, match=r"demo_style.*'planner' or 'waypoints'"):
         _plan(tmp_path, "demo_style: rrt\n")
@@ -51,8 +86,6 @@ def test_a_waypoint_demo_lifts_the_grasped_cube_before_the_goal(tmp_path):
     """PickCube in both styles from the same seed: the same grasp skill; in the waypoint
     style the carry skill first rises WAYPOINT_LIFT straight up from the grasp, and both
     demos succeed (ManiSkill's info["success"], as every kept demo)."""
-    import dataclasses
-
     from msgbench.tasks.recording import get_demos
     from msgbench.tasks.registry import get_task
 

@@ -32,6 +32,7 @@ from msgbench.report.tables import (
 from msgbench.results import retry_counts
 from msgbench.suite.plan import make_plan
 from msgbench.suite.schema import Suite
+from msgbench.tasks.registry import get_task
 
 
 def markdown_table(df: pd.DataFrame, index: str = "") -> str:
@@ -60,6 +61,13 @@ def _budget(s: Suite) -> str:
 Section = tuple[str, str, list[Path]]  # title, markdown body, figures
 
 
+def _style(s: Suite) -> str:
+    """The suite's demo style, naming the tasks whose experts move the same in every style."""
+    same = [t.name for t in s.tasks if s.demo_style not in get_task(t.name).demo_styles]
+    return f"{s.demo_style} style" + (f"; {', '.join(dict.fromkeys(same))}: the planner's demos, no grasped "
+                                      "object to lift" if same else "")
+
+
 def _run_section(s: Suite, r: Results) -> Section:
     """What ran: cells, tasks, seeds, budget, the success convention, code and commands."""
     st = r.table["status"].value_counts().to_dict()
@@ -68,7 +76,7 @@ def _run_section(s: Suite, r: Results) -> Section:
     intro = (f"{s.description}\n\n" if s.description else "") + (
         f"- cells: {len(r.table)} ({st.get('done', 0)} done, {st.get('failed', 0)} failed, "
         f"{st.get('missing', 0)} missing); {n_ep} episodes in all\n"
-        f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))} ({s.demo_style} style); "
+        f"- tasks: {', '.join(r.tasks)}; demos: {', '.join(map(str, r.demo_counts))} ({_style(s)}); "
         f"seeds: {', '.join(map(str, s.seeds))}; {s.eval.episodes} episodes per cell ({split})\n"
         f"- training: {_budget(s)}\n"
         "- success is ManiSkill's own `info[\"success\"]` at any step of the episode (success once; "

@@ -62,8 +62,9 @@ class DemoJob:
 
     @property
     def spec(self) -> TaskSpec:
-        """The task as its demos are recorded: the entry's level and env kwargs, this style."""
-        return dataclasses.replace(task_spec(self.task), demo_style=self.style)
+        """The task as its demos are recorded: the entry's level and env kwargs, this style
+        (the planner's where the task's expert moves the same in both)."""
+        return task_spec(self.task).in_style(self.style)
 
     @cached_property
     def key(self) -> str:

@@ -54,6 +54,9 @@ class TaskSpec:
             target-relative poses after a grasp, or "waypoints", through a lift attached to
             the grasped object first, as RLBench's task waypoints (docs/tasks.md); part of
             the demo cache key when not "planner".
+        demo_styles: the styles the expert tells apart; a task without a grasped object
+            to lift (``Motion.source_lift``) moves the same in every style, so it has only
+            "planner", and :meth:`in_style` maps any other style to it (the same demos and key).
         env_kwargs: extra ``gym.make`` kwargs (``robot_uids="panda"`` is always set).
         variation: default variation options (for example ``spawn_scale``).
         description: one line for ``msgbench list tasks``.
@@ -80,6 +83,7 @@ class TaskSpec:
     expert: Expert
     expert_version: int = 1
     demo_style: str = "planner"
+    demo_styles: tuple[str, ...] = ("planner",)
     env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     variation: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     description: str = ""
@@ -104,6 +108,14 @@ class TaskSpec:
                 )
         if not self.skills:
             raise ValueError(f"task {self.name} needs at least one skill")
+        if self.demo_style not in self.demo_styles:
+            raise ValueError(f"task {self.name} has no demo style {self.demo_style!r}; its styles: "
+                             f"{', '.join(self.demo_styles)} (TaskSpec.in_style maps the others to 'planner')")
+
+    def in_style(self, style: str) -> TaskSpec:
+        """This task with its demos recorded in ``style``, or in the planner's where the
+        expert moves the same in both (then the demo key is the planner's too)."""
+        return dataclasses.replace(self, demo_style=style if style in self.demo_styles else "planner")
 
     @property
     def n_skills(self) -> int:

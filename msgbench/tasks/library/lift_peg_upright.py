@@ -10,7 +10,7 @@ import msgbench.geometry as g
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import DEMO_STYLES, GRIPPER_OPEN, Motion
 from msgbench.tasks.spec import Skill, TaskSpec
 
 HALF_LENGTH = 0.12  # the env's peg_half_length: an upright peg's centre height
@@ -53,6 +53,7 @@ SPEC = TaskSpec(
     frame_readers={"peg": actor("peg")},
     skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("upright", (EE_FRAME, "peg"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     spawn_groups=(("peg",),),
     spawn_center=(0.0, 0.0),
     description="grasp a lying peg and stand it upright on the table",

@@ -15,7 +15,7 @@ import msgbench.geometry as g
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import carry_target, grasp_pose, raised
-from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
+from msgbench.tasks.motion import DEMO_STYLES, DTYPE, GRIPPER_CLOSED, Motion, world_pose
 from msgbench.tasks.spec import Skill, TaskSpec
 
 X_AXIS = torch.tensor([[1.0, 0.0, 0.0]], dtype=DTYPE)
@@ -65,6 +65,7 @@ SPEC = TaskSpec(
     frame_readers={"peg": actor("peg"), "box": actor("box"), "hole": hole_pose},
     skills=(Skill("grasp", (EE_FRAME, "peg")), Skill("insert", ("peg", "hole"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     spawn_groups=(("peg", "box"),),
     spawn_center=(0.0, -0.16),
     # ManiSkill draws the box's yaw in pi/2 +- pi/8 (the hole's direction) and the peg's in

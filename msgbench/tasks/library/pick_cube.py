@@ -5,7 +5,7 @@ from __future__ import annotations
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import Motion
+from msgbench.tasks.motion import DEMO_STYLES, Motion
 from msgbench.tasks.spec import Skill, TaskSpec
 
 
@@ -29,6 +29,7 @@ SPEC = TaskSpec(
     frame_readers={"cube": actor("cube"), "goal": actor("goal_site")},
     skills=(Skill("grasp", (EE_FRAME, "cube")), Skill("carry", ("cube", "goal"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     spawn_groups=(("cube",), ("goal_site",)),
     spawn_center=(0.0, 0.0),
     size_attrs=("cube_half_size",),

@@ -7,7 +7,7 @@ import torch
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import DEMO_STYLES, GRIPPER_OPEN, Motion
 from msgbench.tasks.spec import Skill, TaskSpec
 
 RADIUS = 0.02  # sphere radius; the bin's inner half-width is the same, so it centres itself
@@ -36,6 +36,7 @@ SPEC = TaskSpec(
     frame_readers={"sphere": actor("obj"), "bin": actor("bin")},
     skills=(Skill("grasp", (EE_FRAME, "sphere")), Skill("place", ("sphere", "bin"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     spawn_groups=(("obj", "bin"),),
     spawn_center=(-0.075, 0.0),
     description="pick the sphere and place it in the bin",

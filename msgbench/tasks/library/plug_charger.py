@@ -15,7 +15,7 @@ import msgbench.geometry as g
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import carry_target, grasp_pose, raised
-from msgbench.tasks.motion import DTYPE, GRIPPER_CLOSED, Motion, world_pose
+from msgbench.tasks.motion import DEMO_STYLES, DTYPE, GRIPPER_CLOSED, Motion, world_pose
 from msgbench.tasks.spec import Skill, TaskSpec
 
 X_AXIS = torch.tensor([[1.0, 0.0, 0.0]], dtype=DTYPE)
@@ -75,6 +75,7 @@ SPEC = TaskSpec(
     frame_readers={"charger": actor("charger"), "receptacle": actor("receptacle")},
     skills=(Skill("grasp", (EE_FRAME, "charger")), Skill("plug", ("charger", "receptacle"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     # 2: the plugged-in goal follows the receptacle when a variation moves it (``refresh``);
     # demo sets recorded under spawn_scale before had their success checked at the old goal
     expert_version=2,

@@ -7,7 +7,7 @@ import torch
 from msgbench.frames import EE_FRAME
 from msgbench.tasks.env import actor
 from msgbench.tasks.experts import grasp_pose
-from msgbench.tasks.motion import GRIPPER_OPEN, Motion
+from msgbench.tasks.motion import DEMO_STYLES, GRIPPER_OPEN, Motion
 from msgbench.tasks.spec import Skill, TaskSpec
 
 SIDE = 0.04  # cube side length
@@ -41,6 +41,7 @@ SPEC = TaskSpec(
     frame_readers={"cubeA": actor("cubeA"), "cubeB": actor("cubeB")},
     skills=(Skill("grasp", (EE_FRAME, "cubeA")), Skill("stack", ("cubeA", "cubeB"))),
     expert=expert,
+    demo_styles=DEMO_STYLES,  # its carry skill starts with Motion.source_lift
     spawn_groups=(("cubeA", "cubeB"),),
     spawn_center=(0.0, 0.0),
     size_attrs=("cube_half_size",),
