@@ -246,7 +246,7 @@ def validate(
     json_out: bool = typer.Option(False, "--json", help='print {"cells", "streams_to_train", "episodes", '
                                   '"estimate_s", "not_measured", "lower_bound", "left_out", "stages_s", '
                                   '"floor_s", "floors_s", "ratios", "floor_not_measured", "evaluation_parts_s", '
-                                  '"notes", "workers", "measured"}'),
+                                  '"notes", "core_share", "own_cores_s", "workers", "measured"}'),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
@@ -268,7 +268,9 @@ def validate(
     and the demos' env steps at the raw env's steps/s. With --measure, each missing rate
     is measured first (a few training steps, env steps and policy calls; two demos per
     task) and stored as provisional, so the estimate is whole before the first run.
-    Exits 2 with the file, line and field of the first problems if the suite is malformed.
+    Where the jobs that measured the rates got only a share of their cores' time (CPU
+    over wall seconds: the machine was shared), a note gives the same work on cores of
+    its own. Exits 2 with the file, line and field of the first problems if the suite is malformed.
     """
     import json
 
@@ -289,8 +291,8 @@ def validate(
         out.update(estimate_s=est["seconds"], not_measured=est["missing"], lower_bound=est["lower_bound"],
                    left_out=est["left_out"], stages_s=est["stages"], floor_s=est["floor_s"],
                    floors_s=est["floors"], ratios=est["ratios"], floor_not_measured=est["floor_missing"],
-                   evaluation_parts_s=est["evaluation_parts"], notes=est["notes"], workers=est["workers"],
-                   measured=measured)
+                   evaluation_parts_s=est["evaluation_parts"], notes=est["notes"], core_share=est["core_share"],
+                   own_cores_s=est["own_cores_s"], workers=est["workers"], measured=measured)
         typer.echo(json.dumps(out))
         return
     typer.echo(f"suite {s.name}: {work['cells']} cells ({len(s.tasks)} tasks x {len(s.demos)} demo counts x "

@@ -13,7 +13,7 @@ from rich.console import Console
 
 from msgbench.checksum import verify_folder
 from msgbench.results import read_events
-from msgbench.run import stages
+from msgbench.run import rates, stages
 from msgbench.run.executor import InlineExecutor
 from msgbench.run.runner import Stages, run_plan
 from msgbench.suite import load_suite
@@ -76,7 +76,12 @@ def copy_of(done_run, tmp_path, monkeypatch):
 def test_an_inline_run_does_every_job_once(done_run):
     root, plan, summary = done_run
     assert (summary.done, summary.failed, summary.skipped) == (2, 0, 0)
-    assert len(_events(plan, root, "stream_trained")) == 4 and not _events(plan, root, "retry")
+    trained = _events(plan, root, "stream_trained")
+    assert len(trained) == 4 and not _events(plan, root, "retry")
+    # each job's CPU and wall seconds, and the share of its cores they make, in the rates
+    assert all(0 < e["cpu_seconds"] and e["threads"] >= 1 for e in trained)
+    shares = rates.load_rates(root / "cache")[rates.CORE_SHARE]
+    assert set(shares) == {"training", "evaluation"} and all(0 < v <= 1 for v in shares.values())
     table = pd.read_parquet(root / "results" / "drv" / "table.parquet")
     assert set(table["status"]) == {"done"} and len(table) == 2
     for key in table["key"]:

@@ -8,6 +8,7 @@ from msgbench.policy.flow import STEPS
 from msgbench.run import rates
 from msgbench.run.status import work_left
 from msgbench.suite.loader import load_suite
+from msgbench.suite.plan import make_plan
 
 SMOKE = "suites/smoke.yaml"
 
@@ -75,3 +76,32 @@ def test_a_damaged_rates_file_counts_as_empty_and_is_rewritten(tmp_path):
     rates.update_demo_rate(Job, 10.0, cache)
     rates.update_demo_rate(Job, 20.0, cache)
     assert rates.load_rates(cache)["demo_s"]["PickCube"] == pytest.approx(0.5 * 4.0 + 0.5 * 2.0)
+
+
+def test_a_job_on_a_shared_core_is_named_with_the_time_it_would_take_alone(tmp_path):
+    """A job that got half its core (CPU seconds half its wall seconds) stores that share;
+    the estimate keeps its measured wall rates and names the same work on cores of its own."""
+    assert rates.core_share(dict(cpu_seconds=5.0, seconds=10.0, threads=1)) == pytest.approx(0.5)
+    assert rates.core_share(dict(cpu_seconds=12.0, seconds=10.0, threads=2)) == pytest.approx(0.6)
+    assert rates.core_share(dict(cpu_seconds=11.0, seconds=10.0, threads=1)) == 1.0  # timer granularity
+    assert rates.core_share(dict(seconds=10.0, threads=1)) is None  # a job from before the share was kept
+
+    suite = load_suite(SMOKE)
+    job = next(iter(make_plan(suite).stream_jobs.values()))
+    cache = tmp_path / "cache"
+    _write(cache, dict(train_step_s={"net32x64 h16 batch128": 0.01}))
+    rates.update_train_rate(job, dict(steps=800, seconds=16.0, cpu_seconds=8.0, threads=1), cache)
+    stored = rates.load_rates(cache)
+    assert stored[rates.CORE_SHARE] == {"training": 0.5}
+    assert stored["train_step_s"]["net32x64 h16 batch128"] == pytest.approx(0.5 * 0.01 + 0.5 * 0.02)
+    est = work_left(suite, tmp_path / "results", cache=cache, workers=2)["estimate"]
+    assert est["core_share"]["training"] == 0.5
+    assert est["own_cores_s"] == pytest.approx(0.5 * est["stages"]["training"])
+    note = [line for line in rates.describe(est) if "share of their cores" in line]
+    assert len(note) == 1 and "training 50 %" in note[0] and rates.duration(est["own_cores_s"]) in note[0]
+    # a full share says nothing
+    rates.update_train_rate(job, dict(steps=800, seconds=8.0, cpu_seconds=8.0, threads=1), cache)
+    rates.update_train_rate(job, dict(steps=800, seconds=8.0, cpu_seconds=8.0, threads=1), cache)
+    est = work_left(suite, tmp_path / "results", cache=cache, workers=2)["estimate"]
+    assert est["core_share"]["training"] == pytest.approx(0.875)
+    assert not any("share of their cores" in line for line in rates.describe(est))

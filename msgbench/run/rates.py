@@ -40,6 +40,10 @@ RATES_FILE = "rates.json"
 KEEP = 0.5  # weight of a new measurement against the stored rate (an exponential mean)
 PROVISIONAL = "provisional"  # rate path ("table/key[/batch]") -> how a quick measurement got it
 UPPER_BOUND = "upper bound"  # a provisional note that starts so: the value is an upper bound
+# stage -> the share of their cores' time its jobs got (CPU over wall seconds): rates measured
+# on a shared machine are slower than the same jobs on cores of their own
+CORE_SHARE = "core_share"
+SHARED_BELOW = 0.8  # a share under this is named beside the estimate
 
 
 def rates_path(cache: Path | None = None) -> Path:
@@ -115,12 +119,29 @@ def skill_steps(demos, n_skills: int) -> list[float]:
 
 
 # ---------------------------------------------------------------- refresh (the driver calls these)
+def core_share(info: dict[str, Any]) -> float | None:
+    """The share of its cores' time a job got: its process's CPU seconds over its wall
+    seconds times its torch threads (1.0: the cores were its own; less: other work on the
+    machine took the rest). None where the job did not record both."""
+    cpu, wall, threads = info.get("cpu_seconds"), info.get("seconds"), info.get("threads")
+    if cpu is None or not wall or not threads:
+        return None
+    return min(1.0, cpu / (wall * threads))
+
+
+def _mix_share(rates: dict[str, Any], stage: str, info: dict[str, Any]) -> None:
+    share = core_share(info)
+    if share is not None:
+        _mix(rates, (CORE_SHARE, stage), share)
+
+
 def update_eval_rates(cell, result: dict[str, Any], model, cache: Path | None = None) -> None:
     """A finished cell's env and policy timing."""
     timing = result.get("timing") or {}
     if not timing.get("env_steps") or not timing.get("calls"):
         return
     rates = load_rates(cache)
+    _mix_share(rates, "evaluation", result)
     task = cell.task.name
     _mix(rates, ("env_steps_per_s", task), timing["env_steps"] / max(timing["env"], 1e-9))
     _mix(rates, ("steps_per_episode", task), timing["env_steps"] / max(len(result["episodes"]), 1))
@@ -134,6 +155,7 @@ def update_train_rate(job, info: dict[str, Any], cache: Path | None = None) -> N
         return
     rates = load_rates(cache)
     _mix(rates, ("train_step_s", train_class(job.cfg, job.train)), info["seconds"] / info["steps"])
+    _mix_share(rates, "training", info)
     if job.train.patience is not None and info.get("budget"):  # where early stopping ends, per task
         _mix(rates, ("train_stop_fraction", job.demos.task.name), info["steps"] / info["budget"])
     _save(rates, cache)
@@ -342,6 +364,8 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
         left_out.append(f"evaluation of {_count(acc['evaluation'].unknown, 'cell')} ({', '.join(why)})")
     w = max(1, workers)
     stages = {s: acc[s].seconds / w for s in STAGES}
+    shares = {s: rates.get(CORE_SHARE, {}).get(s) for s in STAGES}
+    own = {s: stages[s] * (shares[s] or 1.0) for s in STAGES}  # the same work on cores of its own
     floors = {s: None if acc[s].jobs and acc[s].no_floor == acc[s].jobs else acc[s].floor / w for s in STAGES}
     ratios = {s: acc[s].both_seconds / acc[s].both_floor if acc[s].both_floor > 0 else None for s in STAGES}
     both = [sum(acc[s].both_seconds for s in STAGES), sum(acc[s].both_floor for s in STAGES)]
@@ -351,7 +375,8 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
                 floors=floors, floor_s=sum(f for f in floors.values() if f is not None),
                 ratios=ratios, ratio=both[0] / both[1] if both[1] > 0 else None,
                 floor_missing=sorted(floor_missing), floor_partial={s: acc[s].no_floor for s in STAGES},
-                evaluation_parts=dict(env=env_s / w, policy=policy_s / w), notes=notes)
+                evaluation_parts=dict(env=env_s / w, policy=policy_s / w), notes=notes,
+                core_share=shares, own_cores_s=sum(own.values()))
 
 
 def _count(n: int, one: str, many: str | None = None) -> str:
@@ -401,6 +426,13 @@ def describe(est: dict[str, Any]) -> list[str]:
         if parts["env"] + parts["policy"] > 0:
             lines.append(f"    evaluation: {duration(parts['env'])} of env steps in the rollout loop, "
                          f"{duration(parts['policy'])} of policy calls")
+    shared = {s: v for s, v in est["core_share"].items() if v is not None and v < SHARED_BELOW
+              and est["jobs"][s] and est["stages"][s] > 0}
+    if shared:
+        got = ", ".join(f"{s} {100 * v:.0f} %" for s, v in shared.items())
+        lines.append(f"  note: the jobs whose rates these are got a share of their cores' time ({got}: CPU over "
+                     "wall seconds, the rest went to other work on the machine); on cores of its own this work "
+                     f"would take about {duration(est['own_cores_s'])}")
     lines += [f"  note: {n}" for n in est["notes"]]
     if est["missing"]:
         lines.append("  not measured yet (left out of the estimate; `validate --measure` or a run measures them):")

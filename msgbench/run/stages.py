@@ -90,13 +90,14 @@ def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1,
         held_out = local_demos(job.held_out, held_out_files)
     m = n_samples(job, demos)
     train = job.train_config(m)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with tempfile.TemporaryDirectory(prefix="msgbench-stream-") as root:
         model, _ = get_stream(demos, job.choice, job.cfg, train, root=Path(root), held_out=held_out)
         path = job.path(m, Path(root))
         blob = path.read_bytes()
     fit = model.fit_record
-    info = dict(samples=m, steps=fit.steps, budget=train.steps, seconds=time.perf_counter() - t0)
+    info = dict(samples=m, steps=fit.steps, budget=train.steps, seconds=time.perf_counter() - t0,
+                cpu_seconds=time.process_time() - c0, threads=threads)
     if fit.best_step is not None:
         info.update(best_step=fit.best_step, held_out_error=fit.held_out_error)
     return blob, info
@@ -163,7 +164,7 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
     """Run the cell's episodes in ManiSkill; returns per-episode rows and trace files.
     The envs come from ``pool`` and stay there for the worker's next cell."""
     _threads(threads)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     spec = task_spec(cell.task)
     demos = local_demos(cell.demos, demo_files)
     streams = []
@@ -212,7 +213,7 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
         pool.close()
         raise
     return dict(episodes=rows, traces=traces, seconds=time.perf_counter() - t0, batch=size,
-                timing=dataclasses.asdict(timing))
+                cpu_seconds=time.process_time() - c0, threads=threads, timing=dataclasses.asdict(timing))
 
 
 # One worker's episodes in flight at once. Envs cost little memory (measured: a state-only
