@@ -403,13 +403,18 @@ def report(
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (as given to run)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds (as given to run)"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
+    against: str = typer.Option(None, "--against", help="another suite's results (name or file, under "
+                                "--results) to compare with, method by method"),
 ) -> None:
     """Write reports/<suite>.md and a self-contained .html: the paper's tables and plots.
 
     Success rates with 95% intervals, mean +- std over seeds, composer x weighting,
     ablation deltas and data scaling. Works on a partial run; missing and failed cells
     are marked. Without --tasks/--seeds/--episodes it reports what the last run of the
-    suite ran (its subset included); with them, that subset of the suite file.
+    suite ran (its subset included); with them, that subset of the suite file. With
+    --against OTHER (for example the same table in another demo style or at another
+    level), it adds each method's success minus OTHER's, and each MSG variant's gap over
+    each baseline against OTHER's, paired on the evaluation scenes the cells share.
     """
     from msgbench.checksum import ChecksumError
     from msgbench.policy.checkpoint_header import CheckpointError
@@ -421,6 +426,16 @@ def report(
     if overrides and not suite:
         typer.echo("error: --tasks, --seeds and --episodes need a suite", err=True)
         raise typer.Exit(2)
+    if against and not suite:
+        typer.echo("error: --against needs a suite to compare with it", err=True)
+        raise typer.Exit(2)
+    other = None
+    if against:
+        o = _suite_or_exit(against, results, {}, prefer_run=True)
+        if not (results / o.name).is_dir():
+            typer.echo(f"error: --against {against}: no results under {results / o.name}; run it first", err=True)
+            raise typer.Exit(2)
+        other = (o, results / o.name)
     names = [suite] if suite else sorted(p.parent.name for p in results.glob("*/suite.json"))
     if not names:
         typer.echo(f"error: no suite results under {results}/; run `msgbench run SUITE` first", err=True)
@@ -428,7 +443,7 @@ def report(
     for name in names:
         s = _suite_or_exit(name, results, overrides, prefer_run=True)  # what was run, with its subset
         try:  # every cell and checkpoint read is verified against its SHA-256
-            md, html = write_report(s, results / s.name, out)
+            md, html = write_report(s, results / s.name, out, against=other)
         except (ChecksumError, CheckpointError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None

@@ -211,3 +211,70 @@ def test_scaling_claims_state_both_paper_claims_with_paired_intervals(tmp_path):
     assert "+0.30 [" in second and "the gap changed by -0.30 [" in second and "it shrank" in second
     md = write_report(suite, suite_dir, tmp_path / "reports")[0].read_text()
     assert "## Data scaling: the paper's two claims" in md and "it shrank" in md
+
+
+AGAINST = """\
+name: {name}
+tasks: [PickCube, OpenDrawer]
+demos: [10]
+seeds: [0, 1]
+demo_style: {style}
+methods:
+  - {{baseline: object_frame, name: object frame}}
+  - {{composer: ensemble, weighting: exponential, name: MSG ensemble}}
+eval: {{episodes: 20}}
+"""
+
+
+def _chosen_results(tmp_path, name: str, style: str, wins: dict[tuple[str, str], list[int]]):
+    """A suite's results whose cells succeed on the chosen episode indices (same for both seeds)."""
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(AGAINST.format(name=name, style=style))
+    suite = load_suite(path)
+    suite_dir = tmp_path / "results" / name
+    for cell in make_plan(suite).cells:
+        won = set(wins[(cell.method.label(), cell.task.name)])
+        rows = [dict(episode=k, seed=s, success=k in won, success_at_end=k in won, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
+        write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    return suite, suite_dir
+
+
+def test_a_suite_against_another_pairs_methods_and_gaps_on_shared_scenes(tmp_path):
+    """Known answers: in the waypoint suite the object frame loses 6 of 20 PickCube scenes it
+    won with planner demos and MSG loses 1; OpenDrawer is the same in both. So the object
+    frame changes by -0.30 on PickCube, MSG by -0.05, and MSG's gap over the object frame
+    grows by +0.25; every OpenDrawer entry is 0."""
+    from msgbench.report.tables import against_table, gap_change, gap_change_table
+
+    of, msg = "object frame", "MSG ensemble"
+    planner = {(of, "PickCube"): range(12), (msg, "PickCube"): range(14),
+               (of, "OpenDrawer"): range(20), (msg, "OpenDrawer"): range(20)}
+    waypoints = {**planner, (of, "PickCube"): range(6), (msg, "PickCube"): range(1, 14)}
+    a = _chosen_results(tmp_path, "wp", "waypoints", waypoints)
+    b = _chosen_results(tmp_path, "pl", "planner", planner)
+    ra, rb = (Results(make_plan(s), d) for s, d in (a, b))
+    deltas = against_table(ra, rb, 10)
+    assert deltas.loc[of, "PickCube"].startswith("-0.30 [") and deltas.loc[msg, "PickCube"].startswith("-0.05 [")
+    assert deltas.loc[of, "OpenDrawer"].startswith("+0.00 [")
+    # the paired interval of the object frame's change: 6 of 20 scenes lost in each of two seeds
+    d = gap_change(ra, rb, msg, of, ["PickCube"], 10)
+    assert d[0] == pytest.approx(0.25) and 0.0 < d[1] < 0.25 < d[2] < 0.5
+    gaps = gap_change_table(ra, rb, 10)
+    assert list(gaps.index) == [f"{msg} vs {of}"] and gaps.loc[f"{msg} vs {of}", "PickCube"].startswith("+0.25 [")
+    assert gaps.loc[f"{msg} vs {of}", "OpenDrawer"] == "+0.00 [+0.00, +0.00]"
+    md = write_report(a[0], a[1], tmp_path / "reports", against=(b[0], b[1]))[0].read_text()
+    assert "## Against pl (10 demos)" in md and "waypoints style; OpenDrawer: the planner's demos" in md
+    # cells that do not share their scenes are not paired: a suite of other evaluation seeds
+    other = load_suite(tmp_path / "pl.yaml").model_copy(update={"name": "pl"})
+    other = other.model_copy(update={"eval": other.eval.model_copy(update={"split": "val"})})
+    moved = tmp_path / "moved"
+    for cell in make_plan(other).cells:
+        won = set(planner[(cell.method.label(), cell.task.name)])
+        rows = [dict(episode=k, seed=s, success=k in won, success_at_end=k in won, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
+        write_cell(moved, cell, dict(episodes=rows), 10.0)
+    rv = Results(make_plan(other), moved)
+    assert gap_change(ra, rv, msg, of, ["PickCube"], 10) is None
+    assert ra.paired_differences(of, of, ["PickCube"], 10, other=rv) is None
+    assert against_table(ra, rv, 10).loc[of, "PickCube"].startswith("-0.30 [")  # unpaired, same means

@@ -17,11 +17,13 @@ from msgbench.report import plots
 from msgbench.report.tables import (
     Results,
     ablation_table,
+    against_table,
     baseline_delta_table,
     command_lines,
     commit_lines,
     composer_weighting_table,
     frame_error_table,
+    gap_change_table,
     main_table,
     problem_cells,
     provenance_warning,
@@ -199,23 +201,49 @@ def _problem_sections(r: Results) -> list[Section]:
     return [("Failed and missing cells", markdown_table(bad.set_index("task"), "task"), [])] if len(bad) else []
 
 
-def _sections(s: Suite, r: Results, figdir: Path) -> list[Section]:
+def _against_sections(s: Suite, r: Results, other: tuple[Suite, Results] | None) -> list[Section]:
+    """This suite against another (a demo style, a level): each method's change, and each
+    MSG variant's gap over each baseline here against there."""
+    if other is None:
+        return []
+    o, ro = other
+    out = []
+    for n in r.demo_counts:
+        deltas, gaps = against_table(r, ro, n), gap_change_table(r, ro, n)
+        if deltas is None:
+            continue
+        body = [f"Success here (`{s.name}`: {_style(s)}) minus in `{o.name}` ({_style(o)}), for the methods "
+                f"and tasks the two share; cells from {'; '.join(commit_lines(ro))} there. A bootstrap 95% "
+                "interval, paired on the evaluation scenes where the two cells share them (the same training "
+                "seed and scenes), unpaired otherwise.", "", markdown_table(deltas, "method")]
+        if gaps is not None:
+            body += ["", "Whether this suite separates MSG from a baseline by more than the other: (MSG minus "
+                     "the baseline here) minus (the same there), per scene, with a bootstrap 95% interval "
+                     "(– where the four cells do not share their scenes).", "", markdown_table(gaps, "gap")]
+        out.append((f"Against {o.name} ({n} demos)", "\n".join(body), []))
+    return out
+
+
+def _sections(s: Suite, r: Results, figdir: Path, other: tuple[Suite, Results] | None = None) -> list[Section]:
     """The report's sections, in order; a section with nothing to show is left out."""
     out = [_run_section(s, r)]
     for n in r.demo_counts:
         out += (_methods_sections(r, n, figdir) + _at_end_sections(r, n) + _baseline_delta_sections(r, n)
                 + _composer_weighting_sections(r, n) + _ablation_sections(r, n))
-    return (out + _transfer_sections(r) + _frame_error_sections(s, r) + _scaling_sections(s, r, figdir)
-            + _weight_sections(r, figdir) + _problem_sections(r))
+    return (out + _against_sections(s, r, other) + _transfer_sections(r) + _frame_error_sections(s, r)
+            + _scaling_sections(s, r, figdir) + _weight_sections(r, figdir) + _problem_sections(r))
 
 
-def write_report(suite: Suite, suite_dir: Path, out_dir: Path) -> tuple[Path, Path]:
-    """Write ``<out_dir>/<suite>.md`` (plots in ``<suite>_files/``) and ``<suite>.html``."""
+def write_report(suite: Suite, suite_dir: Path, out_dir: Path,
+                 against: tuple[Suite, Path] | None = None) -> tuple[Path, Path]:
+    """Write ``<out_dir>/<suite>.md`` (plots in ``<suite>_files/``) and ``<suite>.html``.
+    ``against``: another suite and its results folder, compared method by method."""
     out_dir = Path(out_dir)
     figdir = out_dir / f"{suite.name}_files"
     figdir.mkdir(parents=True, exist_ok=True)
     r = Results(make_plan(suite), suite_dir)
-    sections = _sections(suite, r, figdir)
+    other = None if against is None else (against[0], Results(make_plan(against[0]), against[1]))
+    sections = _sections(suite, r, figdir, other)
     stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     md = [f"# msgbench report: {suite.name}", f"_generated {stamp} from {suite_dir}_"]
     page = [f"<h1>msgbench report: {html.escape(suite.name)}</h1>",

@@ -117,26 +117,29 @@ class Results:
         return [g for g in out if g]
 
     def paired_differences(self, a: str, b: str, tasks: list[str], demos: int,
-                           variation: str | None = None, demos_b: int | None = None) -> list[list[np.ndarray]] | None:
+                           variation: str | None = None, demos_b: int | None = None,
+                           other: Results | None = None) -> list[list[np.ndarray]] | None:
         """Per task, per training seed: method a's episode outcomes minus b's on the same
         evaluation scenes, the nested input of a paired bootstrap. None unless every finished
         cell of either method has a partner with the same scenes (then the deltas are unpaired).
-        ``demos_b``: b's demo count, where it is not a's (data scaling's claims)."""
+        ``demos_b``: b's demo count, where it is not a's (data scaling's claims); ``other``:
+        the results b's cells come from, where they are another suite's (``against_table``)."""
         out = []
+        sides = ((self, a, demos), (other or self, b, demos if demos_b is None else demos_b))
         for task in tasks:
             cells = []
-            for method, n in ((a, demos), (b, demos if demos_b is None else demos_b)):
-                rows = self._rows(method, [task], n, variation)
-                cells.append({seed: key for seed, key in zip(rows["seed"], rows["key"]) if key in self.episodes})
+            for r, method, n in sides:
+                rows = r._rows(method, [task], n, variation)
+                cells.append({seed: key for seed, key in zip(rows["seed"], rows["key"]) if key in r.episodes})
             if set(cells[0]) != set(cells[1]):
                 return None
             diffs = []
             for seed in sorted(cells[0]):
-                ka, kb = cells[0][seed], cells[1][seed]
-                ia, ib = np.argsort(self.scenes[ka]), np.argsort(self.scenes[kb])
-                if not np.array_equal(self.scenes[ka][ia], self.scenes[kb][ib]):
+                (ra, ka), (rb, kb) = (sides[0][0], cells[0][seed]), (sides[1][0], cells[1][seed])
+                ia, ib = np.argsort(ra.scenes[ka]), np.argsort(rb.scenes[kb])
+                if not np.array_equal(ra.scenes[ka][ia], rb.scenes[kb][ib]):
                     return None
-                diffs.append(self.episodes[ka][ia] - self.episodes[kb][ib])
+                diffs.append(ra.episodes[ka][ia] - rb.episodes[kb][ib])
             if diffs:
                 out.append(diffs)
         return out
@@ -256,16 +259,17 @@ def ablation_table(r: Results, demos: int) -> pd.DataFrame | None:
 
 
 def _delta(r: Results, a: str, b: str, tasks: list[str], demos: int,
-           demos_b: int | None = None) -> tuple[float, float, float] | None:
+           demos_b: int | None = None, other: Results | None = None) -> tuple[float, float, float] | None:
     """a minus b with a 95% interval: a paired bootstrap over the shared evaluation scenes
     (methods meet the same scenes, so what is hard for one is hard for the other); unpaired
     where the cells do not pair; Newcombe's interval where the differences do not vary.
-    ``demos_b``: b's demo count where it is not a's. None: a side has no episodes."""
+    ``demos_b``: b's demo count where it is not a's; ``other``: b's results where they are
+    another suite's. None: a side has no episodes."""
     nb = demos if demos_b is None else demos_b
-    ga, gb = r.groups(a, tasks, demos), r.groups(b, tasks, nb)
+    ga, gb = r.groups(a, tasks, demos), (other or r).groups(b, tasks, nb)
     if not ga or not gb:
         return None
-    paired = r.paired_differences(a, b, tasks, demos, demos_b=demos_b)
+    paired = r.paired_differences(a, b, tasks, demos, demos_b=demos_b, other=other)
     delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
     pa, pb = _pooled(ga), _pooled(gb)
     flat = lambda x: x.min() == x.max()  # noqa: E731
@@ -275,9 +279,58 @@ def _delta(r: Results, a: str, b: str, tasks: list[str], demos: int,
     return delta, lo, hi
 
 
-def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int, demos_b: int | None = None) -> str:
-    d = _delta(r, a, b, tasks, demos, demos_b)
+def _delta_text(r: Results, a: str, b: str, tasks: list[str], demos: int, demos_b: int | None = None,
+                other: Results | None = None) -> str:
+    d = _delta(r, a, b, tasks, demos, demos_b, other)
     return "–" if d is None else _interval_text(d)
+
+
+def against_table(r: Results, other: Results, demos: int) -> pd.DataFrame | None:
+    """Each method's success here minus in ``other`` (another suite: a demo style, a level),
+    per task the two share and on the averages, paired on the evaluation scenes where the
+    cells pair (the same training seeds and scenes). None: no method and task in common."""
+    tasks = [t for t in r.tasks if t in other.tasks]
+    labels = [m for m in r.methods if m in other.methods]
+    if not tasks or not labels or demos not in other.demo_counts:
+        return None
+    out = {m: {col: _delta_text(r, m, m, ts, demos, other=other) for col, ts in _columns(tasks).items()}
+           for m in labels}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def gap_change(r: Results, other: Results, a: str, b: str, tasks: list[str],
+               demos: int) -> tuple[float, float, float] | None:
+    """How much more a beats b here than in ``other``: (a - b here) - (a - b there), with a
+    bootstrap 95% interval over the evaluation scenes all four cells share (each scene's
+    difference of differences resampled within its training seed). None where the cells
+    do not pair across the suites."""
+    here, there = r.paired_differences(a, b, tasks, demos), other.paired_differences(a, b, tasks, demos)
+    same = [r.paired_differences(m, m, tasks, demos, other=other) for m in (a, b)]
+    if not here or not there or None in same or [len(g) for g in here] != [len(g) for g in there]:
+        return None
+    nested = [[x - y for x, y in zip(gh, gt)] for gh, gt in zip(here, there)]
+    return bootstrap_mean_ci(nested)
+
+
+def gap_change_table(r: Results, other: Results, demos: int) -> pd.DataFrame | None:
+    """``gap_change`` of each default MSG variant over each single-frame baseline, per
+    shared task and on the averages: whether this suite separates MSG from a baseline by
+    more than ``other`` does."""
+    tasks = [t for t in r.tasks if t in other.tasks]
+    common = {k: m for k, m in r.methods.items() if k in other.methods}
+    msgs = [k for k, m in common.items() if _default_options(m)]
+    baselines = [k for k, m in common.items() if not m.is_msg]
+    if not tasks or not msgs or not baselines or demos not in other.demo_counts:
+        return None
+    rows = {}
+    for a in msgs:
+        for b in baselines:
+            cells = {}
+            for col, ts in _columns(tasks).items():
+                d = gap_change(r, other, a, b, ts, demos)
+                cells[col] = "–" if d is None else _interval_text(d)
+            rows[f"{a} vs {b}"] = cells
+    return pd.DataFrame.from_dict(rows, orient="index")
 
 
 def _interval_text(d: tuple[float, float, float]) -> str:
