@@ -82,9 +82,9 @@ def test_plain_progress_lines():
         assert len(lines) == 2  # at most a minute between lines, not more often
         now[0] = 90.0
         p.describe({"streams": 2})
-        assert lines[-1].startswith("[    90 s] running: demos 1/1, streams 0/2 (2 queued or running), cells 1/4")
+        assert lines[-1].startswith("[    90 s] running: demos 1/1, streams 0/2 (2 running), cells 1/4")
         p.advance("streams")
-        assert "streams 1/2 (1 queued or running)" in lines[-1]  # one of the two finished
+        assert "streams 1/2 (1 running)" in lines[-1]  # one of the two finished
         p.fail("streams")
         assert "streams 2/2 (1 failed)" in lines[-1] and "1 failed; ETA" in lines[-1]
         for _ in range(3):

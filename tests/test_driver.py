@@ -82,6 +82,12 @@ def test_an_inline_run_does_every_job_once(done_run):
     assert all(0 < e["cpu_seconds"] and e["threads"] >= 1 for e in trained)
     shares = rates.load_rates(root / "cache")[rates.CORE_SHARE]
     assert set(shares) == {"training", "evaluation"} and all(0 < v <= 1 for v in shares.values())
+    # one worker: the object-frame cell (the suite's first) runs as soon as its two streams
+    # exist, before the MSG cell's other two streams train
+    order = [(e["event"], e.get("method")) for e in _events(plan, root)
+             if e["event"] in ("stream_trained", "cell_done")]
+    assert order == [("stream_trained", None)] * 2 + [("cell_done", "object_frame")] + \
+        [("stream_trained", None)] * 2 + [("cell_done", "msg:ensemble:exponential")]
     table = pd.read_parquet(root / "results" / "drv" / "table.parquet")
     assert set(table["status"]) == {"done"} and len(table) == 2
     for key in table["key"]:

@@ -2,7 +2,8 @@
 
 The driver (``run.runner``) sees only this interface: ``remote(fn, fresh)`` makes a
 submitter, ``put`` shares a value with later jobs, ``wait`` returns the finished handles,
-``get`` a job's result (raising its error), ``cancel`` and ``shutdown``.
+``get`` a job's result (raising its error), ``slots`` how many jobs run at once,
+``cancel`` and ``shutdown``.
 :class:`RayExecutor` is what ``msgbench run`` uses; :class:`InlineExecutor` runs the jobs
 in this process, one at a time in submission order, so the driver's rules (retries,
 dependency failures, damaged caches, resume) are tested on plain functions without a
@@ -11,9 +12,13 @@ cluster.
 
 from __future__ import annotations
 
+import math
 import os
+import time
 from collections.abc import Callable
 from typing import Any
+
+SLOTS_EVERY = 10.0  # seconds between asks of a cluster's CPUs
 
 
 class RayExecutor:
@@ -27,11 +32,21 @@ class RayExecutor:
         import ray
 
         self.ray = ray
+        self.workers, self.address = workers, address
+        self._slots, self._asked = workers, -math.inf
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         if address:
             ray.init(address=address, log_to_driver=False)
         else:  # "local": never join a cluster that happens to run on this machine
             ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
+
+    def slots(self) -> int:
+        """Jobs that can run at once (each takes one CPU): the local workers, or the
+        cluster's CPUs, asked again at most every ``SLOTS_EVERY`` seconds (nodes come and go)."""
+        if self.address and time.monotonic() - self._asked >= SLOTS_EVERY:
+            self._asked = time.monotonic()
+            self._slots = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        return self._slots
 
     def remote(self, fn: Callable, fresh: bool = False) -> Callable[..., Any]:
         opts = dict(num_cpus=1, max_retries=0, retry_exceptions=False)
@@ -74,6 +89,9 @@ class _Job:
 class InlineExecutor:
     """Every job runs in this process, one at a time, oldest first, when the driver waits
     (no cluster, no pickling)."""
+
+    def slots(self) -> int:
+        return 1
 
     def remote(self, fn: Callable, fresh: bool = False) -> Callable[..., _Job]:
         return lambda *args: _Job(fn, args)

@@ -4,7 +4,7 @@ A live display writes nothing useful to a file, so a run that is not in a termin
 prints one line at every finished job (a demo set, a stream or a cell, done or failed)
 and at least once a ``every`` seconds in between::
 
-    [  312 s] cells 3/6 (1 failed): demos 1/1, streams 4/4, cells 3/6 (2 queued or running), 1 failed; ETA 5m 10s
+    [  312 s] cells 3/6 (1 failed): demos 1/1, streams 4/4, cells 3/6 (2 running), 1 failed; ETA 5m 10s
 
 The ETA is :class:`msgbench.run.eta.Eta`'s: every job's expected seconds from the
 measured rates (those ``msgbench validate`` adds up), corrected by how long the finished
@@ -107,7 +107,7 @@ class PlainProgress:
     def line(self, event: str) -> str:
         parts = []
         for k in KINDS:
-            extra = [f"{self.running[k]} queued or running"] if self.running.get(k) else []
+            extra = [f"{self.running[k]} running"] if self.running.get(k) else []
             extra += [f"{self.failed[k]} failed"] if self.failed[k] else []
             parts.append(f"{k} {self.done[k]}/{self.totals[k]}" + (f" ({', '.join(extra)})" if extra else ""))
         failed = sum(self.failed.values())
@@ -155,6 +155,6 @@ class LiveProgress:
     def describe(self, running: dict[str, int]) -> None:
         left = self.eta.remaining()  # each row: until its kind and those before it are done
         for kind, tid in self.ids.items():
-            extra = [f"{running.get(kind, 0)} queued or running"]
+            extra = [f"{running.get(kind, 0)} running"]
             extra += [f"{self.failed[kind]} failed"] if self.failed[kind] else []
             self.bar.update(tid, description=f"{kind:8s} ({', '.join(extra)})", eta=left.text(format_clock, kind))

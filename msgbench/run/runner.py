@@ -21,6 +21,8 @@ from __future__ import annotations
 import abc
 import dataclasses
 import functools
+import heapq
+import itertools
 import json
 import os
 import re
@@ -263,8 +265,16 @@ class _Cells(_Handler):
         self.failures += 1
 
 
+# Which ready job starts first when a worker is free: demo sets (everything waits on
+# them), then cells (whose streams exist), then streams; within a kind, the suite's order
+# (task, demo count, seed, method). So a run cut short leaves whole cells of its first
+# tasks, not a stream of every task and no cell.
+URGENCY = {"demos": 0, "cells": 1, "streams": 2}
+
+
 class _Driver:
-    """Submits each job once its inputs exist, and takes each result as it comes."""
+    """Queues each job once its inputs exist, starts the most urgent as workers come free
+    (:data:`URGENCY`), and takes each result as it comes."""
 
     def __init__(self, plan: Plan, suite_dir: Path, cache: Path | None, threads: int, log: EventLog, progress,
                  streams: list[StreamJob], executor, stage_fns: Stages, provenance: dict[str, Any] | None = None):
@@ -282,6 +292,9 @@ class _Driver:
         self.stream_ref: dict[str, Any] = {}
         self.failed: dict[str, str] = {}  # demo key or stream id -> error
         self.pending: dict[Any, tuple[_Handler, Any, float, int, Any]] = {}  # ref -> handler, ident, t0, attempt, call
+        self.queued: list[tuple] = []  # a heap: (urgency, order, n, handler, ident, call, attempt, queued at)
+        self.order: dict[tuple[str, str], int] = {}  # (kind, key) -> the first cell's index that needs it
+        self._n = itertools.count()  # ties: first queued, first started
         self._demo_sets: dict[str, Any] = {}
         self.streams_of: dict[str, list[StreamJob]] = {}  # demo key -> the streams trained on it
         for job in streams:
@@ -289,10 +302,18 @@ class _Driver:
                 self.streams_of.setdefault(key, []).append(job)
 
     def run(self, demo_keys: set[str], cells: list[Cell]) -> None:
+        for i, cell in enumerate(cells):
+            self.order.setdefault(("cells", cell.key), i)
+            self.order.setdefault(("demos", cell.demos.key), i)
+            for job in (j for skill in cell.streams for j in skill):
+                self.order.setdefault(("streams", job.id), i)
+                for key in job.demo_keys:
+                    self.order.setdefault(("demos", key), i)
         self.demos.start(demo_keys)
         waiting = list(cells)
         while True:
             waiting = self.cells.start_ready(waiting)
+            self._start_queued()
             running: dict[str, int] = {}
             for handler, *_ in self.pending.values():
                 running[handler.kind] = running.get(handler.kind, 0) + 1
@@ -305,9 +326,18 @@ class _Driver:
                 self.finish(ref)
 
     def submit(self, handler: _Handler, ident: Any, call, attempt: int = 0) -> None:
-        """Start ``call()`` (an executor submission) as attempt ``attempt`` of a job."""
-        self.pending[call()] = (handler, ident, time.time(), attempt, call)
-        self.progress.start(handler.kind, ident)
+        """Queue ``call()`` (an executor submission) as attempt ``attempt`` of a job; it
+        starts when a worker is free and no more urgent job waits."""
+        rank = (URGENCY[handler.kind], self.order.get((handler.kind, handler.key(ident)), len(self.order)))
+        heapq.heappush(self.queued, (*rank, next(self._n), handler, ident, call, attempt, time.time()))
+
+    def _start_queued(self) -> None:
+        """Start queued jobs, most urgent first, while the executor has free slots: the
+        executor's own queue stays empty, so the order here is the order they run in."""
+        while self.queued and len(self.pending) < self.executor.slots():
+            *_, handler, ident, call, attempt, t0 = heapq.heappop(self.queued)
+            self.pending[call()] = (handler, ident, t0, attempt, call)
+            self.progress.start(handler.kind, ident)
 
     def finish(self, ref) -> None:
         """Take a finished job: write its artefact, start it again, or record its failure."""
