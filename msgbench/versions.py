@@ -21,14 +21,17 @@ DEMO_VERSION = 1
 TRAIN_VERSION = 2  # 2: logvar targets per aligned time step across demos (was: pooled in progress bins)
 
 # Evaluating a cell: compose/ (solvers, both backends, scores, weightings, batched evaluation),
-# policy/single.py and api.py, tasks/rollout.py, env.py and scene_variants.py, perception/, run/stages.py's
+# policy/single.py and api.py, the float64 forward of policy/network.py's Conv1d, tasks/rollout.py,
+# env.py and scene_variants.py, perception/, run/stages.py's
 # run_cell_job and build_policy. Bump it whenever a change to composition, rollout or
 # evaluation code changes any result (success, steps, episode rows), batched evaluation
 # included: cells are reused by key, so an unbumped change would be reported as if it
 # had been measured.
 # 1: batched evaluation (float64 streams, per-episode random streams); 2: episodes run to
-# their step budget by default, recording success at the end as well as success once
-EVAL_VERSION = 2
+# their step budget by default, recording success at the end as well as success once;
+# 3: float64 convolutions as one matrix product (policy calls about 2x faster; the networks'
+# outputs change by about 1e-15, which contact physics may grow)
+EVAL_VERSION = 3
 
 
 def all_versions() -> dict[str, int]:

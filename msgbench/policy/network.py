@@ -7,6 +7,7 @@ import dataclasses
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -39,8 +40,29 @@ class SinusoidalTime(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` whose float64 forward (evaluation) is one matrix product over the
+    unfolded windows: about 2x faster policy calls than torch's own float64 convolution on
+    the CPU (``benchmarks/conv_gemm.py``), equal to it to about 1e-15, and a row's output
+    depends on the rows beside it by rounding alone, as with torch's (about 4e-15 over the
+    UNet; ``tests/test_conv_gemm.py``, ``tests/test_batched_eval.py``). Other dtypes
+    (float32 training) keep torch's kernel, so training is unchanged; the parameters and
+    their names are ``nn.Conv1d``'s, so checkpoints load as before."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype != torch.float64 or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+            return super().forward(x)
+        (kernel,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        windows = F.pad(x, (pad, pad)).unfold(2, kernel, stride)  # (B, C_in, L_out, kernel)
+        B, _, L, _ = windows.shape
+        out = windows.permute(0, 2, 1, 3).reshape(B * L, -1) @ self.weight.reshape(self.out_channels, -1).T
+        if self.bias is not None:
+            out = out + self.bias
+        return out.reshape(B, L, self.out_channels).transpose(1, 2)
+
+
 def _conv_block(cin: int, cout: int, kernel: int, groups: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv1d(cin, cout, kernel, padding=kernel // 2),
+    return nn.Sequential(Conv1d(cin, cout, kernel, padding=kernel // 2),
                          nn.GroupNorm(min(groups, cout), cout), nn.Mish())
 
 
@@ -52,7 +74,7 @@ class FiLMResBlock(nn.Module):
         self.block1 = _conv_block(cin, cout, kernel, groups)
         self.block2 = _conv_block(cout, cout, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
-        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.skip = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         h = self.block1(x)
@@ -74,7 +96,7 @@ class UNet1D(nn.Module):
             last = i == len(dims) - 2
             self.down.append(nn.ModuleList([
                 FiLMResBlock(a, b, cd, k, gr), FiLMResBlock(b, b, cd, k, gr),
-                nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+                nn.Identity() if last else Conv1d(b, b, 3, stride=2, padding=1)]))
         mid = dims[-1]
         self.mid = nn.ModuleList([FiLMResBlock(mid, mid, cd, k, gr), FiLMResBlock(mid, mid, cd, k, gr)])
         self.up = nn.ModuleList()
@@ -84,7 +106,7 @@ class UNet1D(nn.Module):
                 FiLMResBlock(2 * a, b, cd, k, gr), FiLMResBlock(b, b, cd, k, gr),
                 nn.ConvTranspose1d(b, b, 4, stride=2, padding=1)]))
         first = cfg.down_dims[0]
-        self.final = nn.Sequential(_conv_block(first, first, k, gr), nn.Conv1d(first, c_out, 1))
+        self.final = nn.Sequential(_conv_block(first, first, k, gr), Conv1d(first, c_out, 1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         c = torch.cat([self.time(t), cond], dim=-1)
