@@ -26,7 +26,7 @@ from msgbench.policy.units import Normalizer
 from msgbench.policy.variance import grouped, variance_table
 
 SCHEDULES = ("cosine", "constant")
-EARLY_STOP_PATIENCE = 500  # steps; benchmarks/early_stop.py on PickCube and StackCube (docs/tuning.md)
+EARLY_STOP_PATIENCE = 500  # steps; benchmarks/early_stop.py on four tasks (docs/tuning.md); off by default
 EARLY_STOP_MIN_DELTA = 0.01  # the same measurement; 0.02 at patience 200 lost success
 
 
