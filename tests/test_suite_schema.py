@@ -166,7 +166,7 @@ def test_validate_json_counts(tmp_path):
     got = json.loads(result.stdout)
     assert set(got) == {"cells", "streams_to_train", "episodes", "estimate_s", "not_measured", "lower_bound",
                         "left_out", "stages_s", "floor_s", "floors_s", "ratios", "floor_not_measured",
-                        "evaluation_parts_s", "notes", "workers", "measured"}
+                        "evaluation_parts_s", "notes", "core_share", "own_cores_s", "workers", "measured"}
     assert got["cells"] == 4 and got["episodes"] == 12
     # object_frame's two streams are MSG streams: 4 per seed, 2 seeds (the test cache is empty)
     assert got["streams_to_train"] <= 8

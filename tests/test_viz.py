@@ -2,6 +2,7 @@
 scrubbed, a headless-browser screenshot, and the weight-schedule figure."""
 
 import socket
+import time
 import urllib.request
 
 import numpy as np
@@ -459,6 +460,18 @@ def _project(camera, points):
                      f * local[:, 1] / local[:, 2] + camera.image_height / 2], -1)
 
 
+def _client_camera(viewer, width: int, height: int, timeout: float = 10.0):
+    """The browser's camera as viser last heard of it, once it reports the page's size: on
+    a loaded machine its first report can predate the viewport's size override (it was
+    1280 x 657 once, with the screenshot at 1280 x 800)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        camera = next(iter(viewer.server.get_clients().values())).camera
+        if (camera.image_width, camera.image_height) == (width, height) or time.monotonic() > deadline:
+            return camera
+        time.sleep(0.2)
+
+
 @pytest.mark.slow
 @pytest.mark.sim
 @pytest.mark.skipif(find_chromium() is None, reason="Debian's chromium is not installed (scripts/setup.sh installs it)")
@@ -472,7 +485,7 @@ def test_browser_shows_the_robot_and_the_cube_in_their_colours(recorded, tmp_pat
         viewer.slider.value = 0  # the cube on the table, the arm above it
         with BrowserSession(viewer.url, ready_text="source weight per call") as page:
             shot = _rgb(page.capture(tmp_path / "scene.png"))
-            camera = next(iter(viewer.server.get_clients().values())).camera
+            camera = _client_camera(viewer, shot.shape[1], shot.shape[0])
             hidden = [n for b in ("cube", *LINKS) for n in [viewer.nodes[f"/world/scene/{b}"]]]
             for node in hidden:
                 node.visible = False
