@@ -2,6 +2,7 @@
 runner's own writers with chosen episode outcomes (no simulator: this checks the
 tables' arithmetic, marking and layout; the end-to-end run is in test_suite_run)."""
 
+import shutil
 import textwrap
 
 import numpy as np
@@ -278,3 +279,13 @@ def test_a_suite_against_another_pairs_methods_and_gaps_on_shared_scenes(tmp_pat
     assert gap_change(ra, rv, msg, of, ["PickCube"], 10) is None
     assert ra.paired_differences(of, of, ["PickCube"], 10, other=rv) is None
     assert against_table(ra, rv, 10).loc[of, "PickCube"].startswith("-0.30 [")  # unpaired, same means
+    # an average needs every one of its tasks on both sides: with OpenDrawer never run there,
+    # "all tasks" would compare PickCube and OpenDrawer here with PickCube alone there
+    (tmp_path / "half").mkdir()
+    half = _chosen_results(tmp_path / "half", "pl", "planner", planner)
+    for cell in make_plan(half[0]).cells:
+        if cell.task.name == "OpenDrawer":
+            shutil.rmtree(half[1] / "cells" / cell.key)
+    partial = against_table(ra, Results(make_plan(half[0]), half[1]), 10)
+    assert partial.loc[of, "PickCube"].startswith("-0.30 [")
+    assert partial.loc[of, "OpenDrawer"] == partial.loc[of, "all tasks"] == "–"

@@ -264,11 +264,13 @@ def _delta(r: Results, a: str, b: str, tasks: list[str], demos: int,
     (methods meet the same scenes, so what is hard for one is hard for the other); unpaired
     where the cells do not pair; Newcombe's interval where the differences do not vary.
     ``demos_b``: b's demo count where it is not a's; ``other``: b's results where they are
-    another suite's. None: a side has no episodes."""
+    another suite's. None: a task of ``tasks`` has no episodes on one side (an average over
+    different tasks on the two sides would compare the tasks, not the methods)."""
     nb = demos if demos_b is None else demos_b
-    ga, gb = r.groups(a, tasks, demos), (other or r).groups(b, tasks, nb)
-    if not ga or not gb:
+    rb = other or r
+    if not all(r.groups(a, [t], demos) and rb.groups(b, [t], nb) for t in tasks):
         return None
+    ga, gb = r.groups(a, tasks, demos), rb.groups(b, tasks, nb)
     paired = r.paired_differences(a, b, tasks, demos, demos_b=demos_b, other=other)
     delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
     pa, pb = _pooled(ga), _pooled(gb)
