@@ -149,6 +149,7 @@ def _smoke(tmp_path):
     classes = {rates.policy_class(m, suite.model) for m in suite.methods}
     measured = dict(env_steps_per_s={"PickCube": 200.0, "StackCube": 100.0},
                     steps_per_episode={"PickCube": 80.0, "StackCube": 120.0},
+                    episode_other_s={"PickCube": 0.2, "StackCube": 0.1},
                     demo_s={"PickCube": 2.0, "StackCube": 3.0},
                     train_step_s={"net32x64 h16 batch128": 0.01},
                     policy={c: {"10": 0.5} for c in classes})

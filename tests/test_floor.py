@@ -28,6 +28,7 @@ def _full_rates(suite):
     return dict(
         env_steps_per_s={"PickCube": 200.0, "StackCube": 100.0},
         steps_per_episode={"PickCube": 80.0, "StackCube": 120.0},
+        episode_other_s={"PickCube": 0.2, "StackCube": 0.1},
         demo_s={"PickCube": 2.0, "StackCube": 3.0},
         train_step_s={TRAIN_CLASS: 0.01},
         policy={c: {"10": 0.5} for c in classes},
@@ -75,7 +76,9 @@ def test_floors_add_up_the_bare_work_and_the_ratios_divide_by_them(tmp_path):
     assert est["ratios"]["evaluation"] > 400 / 200  # the loop's env rate and the policy calls on top
     env = 4 * (10 * 80 / 200 + 10 * 120 / 100) / 2  # the evaluation's estimate: env steps in the loop ...
     assert est["evaluation_parts"]["env"] == pytest.approx(env)
-    assert est["evaluation_parts"]["policy"] == pytest.approx(est["stages"]["evaluation"] - env)  # ... and calls
+    other = 4 * (10 * 0.2 + 10 * 0.1) / 2  # ... the episodes' resets and records ...
+    assert est["evaluation_parts"]["other"] == pytest.approx(other)
+    assert est["evaluation_parts"]["policy"] == pytest.approx(est["stages"]["evaluation"] - env - other)  # ... calls
     assert est["floor_s"] == pytest.approx(sum(est["floors"].values()))
     assert est["ratio"] == pytest.approx(est["seconds"] / est["floor_s"])
     lines = rates.describe(est)
@@ -112,7 +115,7 @@ def test_a_missing_floor_rate_leaves_the_estimate_whole_and_names_the_rate(tmp_p
     assert est["floors"]["training"] is None and est["ratios"]["training"] is None
     assert est["floors"]["evaluation"] == pytest.approx(4 * 10 * 80 / 400 / 2)  # PickCube's cells alone
     # the ratio compares the same cells: PickCube's estimate over PickCube's floor
-    pick = 10 * 80 / 200 + 10 * 0.5
+    pick = 10 * 80 / 200 + 10 * 0.5 + 10 * 0.2  # env steps, calls, the rest of its episodes
     assert est["ratios"]["evaluation"] == pytest.approx(pick / (10 * 80 / 400))
     text = "\n".join(rates.describe(est))
     assert "floor rates not measured yet" in text and "raw env steps/s for StackCube" in text
@@ -136,7 +139,7 @@ def test_a_partial_estimate_reads_as_a_lower_bound_and_names_what_it_leaves_out(
     assert f"with 2 workers (leaves out: training of {work['streams_to_train']} streams; evaluation of 5 cells " \
            "(env rates of 1 task, 1 policy class))" in head
     # the seconds it has: PickCube's three cells of measured classes, and the demos
-    pick = 10 * 80 / 200 + 10 * 0.5
+    pick = 10 * 80 / 200 + 10 * 0.5 + 10 * 0.2  # env steps, calls, the rest of its episodes
     assert est["seconds"] == pytest.approx((5 * 2.0 + 5 * 3.0) / 2 + 3 * pick / 2)
     assert rates.headline(est) == head.strip()
     stage_lines = {line.split()[0]: line for line in rates.describe(est)[1:5] if line.startswith("    ")}
@@ -251,7 +254,7 @@ def test_validate_measure_fills_every_missing_rate(tmp_path, monkeypatch):
     assert out["estimate_s"] > 0 and out["floor_s"] > 0
     assert all(out["floors_s"][s] > 0 and out["ratios"][s] > 0 for s in ("demos", "training", "evaluation"))
     measured = {m["rate"] for m in out["measured"]}
-    assert {"demo_s/PickCube", "raw_env_steps_per_s/PickCube", "env_steps_per_s/PickCube",
+    assert {"demo_s/PickCube", "raw_env_steps_per_s/PickCube", "env_steps_per_s/PickCube", "episode_other_s/PickCube",
             "steps_per_episode/PickCube", "train_step_s/net32x64 h16 batch128",
             "train_gflops_per_s/net32x64 h16 batch128", f"policy/single ode{STEPS} net32x64/2",
             f"policy/ensemble K1 ode{STEPS} net32x64/2"} <= measured

@@ -27,6 +27,7 @@ def test_estimate_adds_up_the_measured_rates(tmp_path):
     measured = dict(
         env_steps_per_s={"PickCube": 200.0, "StackCube": 100.0},
         steps_per_episode={"PickCube": 80.0, "StackCube": 120.0},
+        episode_other_s={"PickCube": 0.2, "StackCube": 0.1},
         demo_s={"PickCube": 2.0, "StackCube": 3.0},
         train_step_s={"net32x64 h16 batch128": 0.01},
         policy={c: {"10": 0.5} for c in classes},
@@ -38,14 +39,16 @@ def test_estimate_adds_up_the_measured_rates(tmp_path):
     assert est["missing"] == []
     assert est["stages"]["demos"] == pytest.approx((5 * 2.0 + 5 * 3.0) / 2)
     assert est["stages"]["training"] == pytest.approx(work["streams_to_train"] * 800 * 0.01 / 2)
-    # per cell: 10 episodes x steps / env rate, plus one batch of 10 x ceil(steps / 8) calls of 0.5 s
-    per_task = {"PickCube": 10 * 80 / 200 + 10 * 0.5, "StackCube": 10 * 120 / 100 + 15 * 0.5}
+    # per cell: 10 episodes x steps / env rate, one batch of 10 x ceil(steps / 8) calls of 0.5 s,
+    # and 10 episodes' seconds beside them
+    per_task = {"PickCube": 10 * 80 / 200 + 10 * 0.5 + 10 * 0.2, "StackCube": 10 * 120 / 100 + 15 * 0.5 + 10 * 0.1}
     assert est["stages"]["evaluation"] == pytest.approx(4 * sum(per_task.values()) / 2)
     assert est["seconds"] == pytest.approx(sum(est["stages"].values()))
     # serial episodes: ten calls of one row each, from the per-row cost at the nearest batch
     serial = work_left(suite.model_copy(update={"eval": suite.eval.model_copy(update={"batch": 1})}),
                        tmp_path / "results", cache=cache, workers=2)["estimate"]
-    per_task_serial = {"PickCube": 10 * 80 / 200 + 10 * 10 * 0.05, "StackCube": 10 * 120 / 100 + 10 * 15 * 0.05}
+    per_task_serial = {"PickCube": 10 * 80 / 200 + 10 * 10 * 0.05 + 10 * 0.2,
+                       "StackCube": 10 * 120 / 100 + 10 * 15 * 0.05 + 10 * 0.1}
     assert serial["stages"]["evaluation"] == pytest.approx(4 * sum(per_task_serial.values()) / 2)
 
 

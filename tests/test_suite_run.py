@@ -144,6 +144,7 @@ def test_each_stream_trained_once_and_shared(ci_run):
 def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp_path):
     rates = json.loads((ci_run["cache"] / "rates.json").read_text())
     assert rates["env_steps_per_s"]["PickCube"] > 0 and 0 < rates["steps_per_episode"]["PickCube"] <= 24
+    assert rates["episode_other_s"]["PickCube"] > 0  # the cell's job beside its env steps and calls
     assert rates["train_step_s"]["net32x64 h16 batch64"] > 0
     if any(e["event"] == "demos_recorded" for e in ci_run["after"]):
         assert rates["demo_s"]["PickCube"] > 0  # (the session's demo cache may hold them already)

@@ -127,6 +127,46 @@ def bare_step_gflops(cfg: StreamConfig, batch: int, steps: int = 10, warmup: int
     return train_step_flops(cfg, batch) / bare_step_seconds(cfg, batch, steps, warmup, repeats) / 1e9
 
 
+def _busy(cfg: StreamConfig, batch: int, ready, stop) -> None:
+    model = stream_model(cfg)
+    z, t, cond = step_inputs(cfg, batch)
+    torch.set_num_threads(1)
+    _forward_backward(model, z, t, cond)
+    ready.release()
+    while not stop.is_set():
+        _forward_backward(model, z, t, cond)
+
+
+@contextlib.contextmanager
+def busy_neighbours(n: int, cfg: StreamConfig | None = None, batch: int = 128, start_timeout_s: float = 120.0):
+    """``n`` processes running bare training steps (one torch thread each) for the block:
+    a run's other workers, busy, beside the one whose rates are measured. The cores of a
+    machine slow each other (docs/evaluation.md, floors), so a rate measured alone would
+    be faster than the same job in a run with every worker busy."""
+    if n <= 0:
+        yield
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # a fresh interpreter: no state of this one (Ray, envs) is copied
+    ready, stop = ctx.Semaphore(0), ctx.Event()
+    procs = [ctx.Process(target=_busy, args=(cfg or StreamConfig(), batch, ready, stop), daemon=True)
+             for _ in range(n)]
+    for p in procs:
+        p.start()
+    try:
+        for _ in procs:  # each has run its first step: the load is on
+            ready.acquire(timeout=start_timeout_s)
+        yield
+    finally:
+        stop.set()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
 def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
     """GFLOP/s (CPU seconds, one thread) of an (n x n) float32 matrix product: what a core
     reaches on dense work."""

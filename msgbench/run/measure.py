@@ -28,7 +28,11 @@ replaces a provisional value instead of being averaged with it).
   loop (``policy.train.train_stream``) after a warm-up step, and the bare forward and
   backward's GFLOP/s of that network (``run.floor``).
 
-Torch runs with the threads a run's worker gets (cores // workers).
+Torch runs with the threads a run's worker gets (cores // workers). The floor's bare rates
+(raw env steps/s, bare GFLOP/s) are measured first, alone; every other rate is measured
+beside ``min(workers, cores) - 1`` processes running bare training steps
+(``run.floor.busy_neighbours``): in a run the other workers are busy too, and the cores
+slow each other.
 """
 
 from __future__ import annotations
@@ -57,7 +61,9 @@ DEMOS = 2  # recorded per task: the first pays the set-up, the second is one dem
 RAW_STEPS = 25  # raw env steps timed, RAW_REPEATS times (the best counts), after RAW_WARMUP
 RAW_REPEATS = 3
 RAW_WARMUP = 10
-LOOP_STEPS = 48  # env steps inside the rollout loop
+LOOP_ENVS = 8  # envs (at most: the cell's batch size) run LOOP_STEPS steps in the rollout loop ...
+LOOP_STEPS = 32
+WARM_STEPS = 4  # ... after an episode of WARM_STEPS on the same envs (a kept env is rebuilt at its reset)
 POLICY_CALLS = 3  # timed predict calls at most, after one warm-up call ...
 POLICY_BUDGET_S = 5.0  # ... within this budget
 TRAIN_STEPS = 10  # timed training steps, after one warm-up step
@@ -88,7 +94,7 @@ def needed(plan, todo, to_record, to_train, table: dict[str, Any]) -> dict[str, 
         raw_env_steps_per_s={t: c for t, c in _first([*todo, *to_record], lambda c: c.task.name).items()
                              if t in floor_tasks and not have("raw_env_steps_per_s", t)},
         env_steps_per_s={t: c for t, c in _first(todo, lambda c: c.task.name).items()
-                         if not have("env_steps_per_s", t)},
+                         if not have("env_steps_per_s", t) or not have("episode_other_s", t)},
         steps_per_episode={t: c for t, c in _first(todo, lambda c: c.task.name).items()
                            if not have("steps_per_episode", t)},
         policy={k: c for k, c in _first(todo, lambda c: rates.policy_class(c.method, model)).items()
@@ -166,22 +172,33 @@ class _Measurer:
                    time.perf_counter() - t0)
 
     def env_steps_per_s(self, task: str, cell) -> None:
+        """The rollout loop's env rate, and an episode's seconds beside its env steps and
+        policy calls (the reset that rebuilds its scene, the loop's records) from the same
+        episode, run as a cell runs its episodes: its rollout options, on an env kept from
+        a short episode before it (a kept env is rebuilt at its next reset)."""
         from msgbench.tasks.env import make_envs
-        from msgbench.tasks.rollout import LoopTiming, RolloutConfig, run_episodes
+        from msgbench.tasks.rollout import LoopTiming, run_episodes
 
         t0 = time.perf_counter()
         spec = task_spec(cell.task)
         policy = self.policy(cell)
-        envs = make_envs(spec, 1, variation=dict(cell.variation_options) or None)
+        rows = min(LOOP_ENVS, batch_size(cell.eval.batch, len(cell.eval_seeds)))
+        seeds = list(cell.eval_seeds[:rows])
+        envs = make_envs(spec, rows, variation=dict(cell.variation_options) or None)
         timing = LoopTiming()
+        config = dataclasses.replace(cell.eval.rollout_config(), max_steps=LOOP_STEPS)
         try:
-            run_episodes(spec, envs, policy, [cell.eval_seeds[0]],
-                         RolloutConfig(exec_horizon=cell.eval.exec_horizon, frame_rule=cell.eval.frame_rule,
-                                       max_steps=LOOP_STEPS), timing=timing)
+            run_episodes(spec, envs, policy, seeds, dataclasses.replace(config, max_steps=WARM_STEPS))
+            t1 = time.perf_counter()
+            run_episodes(spec, envs, policy, seeds, config, timing=timing)
+            wall = time.perf_counter() - t1
         finally:
             envs.close()
-        self.store(("env_steps_per_s", task), timing.env_steps / max(timing.env, 1e-9),
-                   f"{timing.env_steps} env steps in the rollout loop, untrained policy", time.perf_counter() - t0)
+        how = f"{rows} env{'s' if rows > 1 else ''} x {LOOP_STEPS} steps in the rollout loop, untrained policy"
+        self.store(("env_steps_per_s", task), timing.env_steps / max(timing.env, 1e-9), how,
+                   time.perf_counter() - t0)
+        self.store(("episode_other_s", task), max(0.0, wall - timing.env - timing.policy) / rows,
+                   f"{how}: seconds per episode beside env steps and calls (its reset, the loop's records)", 0.0)
 
     def steps_per_episode(self, task: str, cell) -> None:
         budget = task_spec(cell.task).max_episode_steps
@@ -273,8 +290,8 @@ class _Measurer:
                    time.perf_counter() - t0)
 
 
-ORDER = ("demo_s", "demo_skill_steps", "raw_env_steps_per_s", "env_steps_per_s", "steps_per_episode",
-         "train_step_s", "train_gflops_per_s", "policy")
+FLOOR_KINDS = ("raw_env_steps_per_s", "train_gflops_per_s")  # measured alone: one core's bare work
+ORDER = ("demo_s", "demo_skill_steps", "env_steps_per_s", "steps_per_episode", "train_step_s", "policy")
 
 
 def measure_missing(suite, suite_dir: Path, cache: Path | None = None, workers: int | None = None,
@@ -294,15 +311,27 @@ def measure_missing(suite, suite_dir: Path, cache: Path | None = None, workers: 
     t0 = time.perf_counter()
     count = sum(len(v) for v in todo_list.values())
     echo(f"measuring {count} missing rates ({threads} torch thread{'s' if threads > 1 else ''}, as a worker has):")
+    # the other workers of a run, busy while the rates a run's jobs see are measured
+    neighbours = max(0, min(workers or cpus, cpus) - 1) if any(k in todo_list for k in ORDER) else 0
+    load = next(iter(to_train), None)  # a stream job of the suite: its network is the load
     try:
         with tempfile.TemporaryDirectory(prefix="msgbench-measure-") as root:
             m = _Measurer(plan, todo, cache, Path(root), echo)
-            for kind in ORDER:
-                for key, item in todo_list.get(kind, {}).items():
-                    try:
-                        getattr(m, "policy_rate" if kind == "policy" else kind)(key, item)
-                    except Exception as e:  # one rate that cannot be measured leaves the others
-                        echo(f"  could not measure {kind} for {key}: {type(e).__name__}: {e}")
+
+            def run(kinds) -> None:
+                for kind in kinds:
+                    for key, item in todo_list.get(kind, {}).items():
+                        try:
+                            getattr(m, "policy_rate" if kind == "policy" else kind)(key, item)
+                        except Exception as e:  # one rate that cannot be measured leaves the others
+                            echo(f"  could not measure {kind} for {key}: {type(e).__name__}: {e}")
+
+            run(FLOOR_KINDS)
+            if neighbours:
+                echo(f"  the rest beside {neighbours} busy process{'es' if neighbours > 1 else ''} "
+                     "(a run's other workers)")
+            with floor.busy_neighbours(neighbours, load.cfg if load else None, load.train.batch if load else 128):
+                run(ORDER)
     finally:
         torch.set_num_threads(before)
     echo(f"measured {len(m.measured)} rates in {time.perf_counter() - t0:.0f} s, stored in "

@@ -3,7 +3,9 @@
 Every run refreshes ``$MSGBENCH_CACHE/rates.json`` from what its stages measured:
 
 - per task: env steps per second (single env, inside the rollout loop), env steps per
-  episode, seconds per recorded demo, and a recorded demo's env steps per skill;
+  episode, an episode's seconds beside its env steps and policy calls (``episode_other_s``:
+  resets that rebuild scenes, loading the streams, the loop's records, traces), seconds
+  per recorded demo, and a recorded demo's env steps per skill;
 - per policy cost class (:func:`policy_class`: composer, particles, corrector and ODE
   steps, network width; the weighting does not change the cost): seconds per policy call
   and per batch row, at the batch sizes seen;
@@ -145,6 +147,9 @@ def update_eval_rates(cell, result: dict[str, Any], model, cache: Path | None = 
     task = cell.task.name
     _mix(rates, ("env_steps_per_s", task), timing["env_steps"] / max(timing["env"], 1e-9))
     _mix(rates, ("steps_per_episode", task), timing["env_steps"] / max(len(result["episodes"]), 1))
+    if result.get("seconds") is not None:  # the cell's job beside its env steps and calls, per episode
+        other = result["seconds"] - timing["env"] - timing["policy"]
+        _mix(rates, ("episode_other_s", task), max(0.0, other) / max(len(result["episodes"]), 1))
     batch = str(round(timing["rows"] / timing["calls"]))
     _mix(rates, ("policy", policy_class(cell.method, model), batch), timing["policy"] / timing["calls"])
     _save(rates, cache)
@@ -254,7 +259,7 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
     (stage -> seconds, None where no job of the stage has its floor rates), ``floor_s``,
     ``ratios`` (stage -> estimate / floor, None where no job has both), ``ratio``,
     ``floor_missing`` (the floor's rates not measured), ``evaluation_parts`` (the
-    evaluation's seconds in env steps and in policy calls) and ``notes`` (parts of the
+    evaluation's seconds in env steps, in policy calls and in the rest of its episodes) and ``notes`` (parts of the
     estimate that are upper bounds or estimated step counts).
     """
     marks = rates.get(PROVISIONAL, {})
@@ -320,18 +325,21 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
     no_env: set[str] = set()
     no_policy: set[str] = set()
     bounded: set[str] = set()
-    env_s = policy_s = 0.0  # the evaluation's estimate, split
+    env_s = policy_s = other_s = 0.0  # the evaluation's estimate, split
     for cell in cells:
         task = cell.task.name
         cls = policy_class(cell.method, plan.suite.model)
         env_rate = rates.get("env_steps_per_s", {}).get(task)
         steps_ep = rates.get("steps_per_episode", {}).get(task)
+        other_ep = rates.get("episode_other_s", {}).get(task)
         table = rates.get("policy", {}).get(cls)
         if env_rate is None:
             missing.add(f"env steps/s for {task}")
         if steps_ep is None:
             missing.add(f"steps per episode for {task}")
-        if env_rate is None or steps_ep is None:
+        if other_ep is None:
+            missing.add(f"seconds per episode beside env steps and policy calls for {task}")
+        if env_rate is None or steps_ep is None or other_ep is None:
             no_env.add(task)
         if table is None:
             missing.add(f"policy seconds per call for '{cls}'")
@@ -340,15 +348,16 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
             bounded.add(task)
         episodes = len(cell.eval_seeds)
         floor = env_floor(task, None if steps_ep is None else episodes * steps_ep)
-        if env_rate is None or steps_ep is None or table is None:
+        if env_rate is None or steps_ep is None or other_ep is None or table is None:
             acc["evaluation"].add(None, floor)
             continue
         batch = batch_size(cell.eval.batch, episodes, camera=cell.method.frame_source != "sim")
         calls = math.ceil(steps_ep / cell.eval.exec_horizon)
         batches = math.ceil(episodes / batch)
         env, policy = episodes * steps_ep / env_rate, batches * calls * call_seconds(table, batch)
-        env_s, policy_s = env_s + env, policy_s + policy
-        acc["evaluation"].add(env + policy, floor)
+        other = episodes * other_ep
+        env_s, policy_s, other_s = env_s + env, policy_s + policy, other_s + other
+        acc["evaluation"].add(env + policy + other, floor)
     if bounded:
         notes.append(f"steps per episode of {', '.join(sorted(bounded))} at the step budget: an upper bound "
                      "(episodes stop at their first success)")
@@ -375,7 +384,7 @@ def estimate(plan, cells, demo_jobs, stream_jobs, rates: dict[str, Any], *, work
                 floors=floors, floor_s=sum(f for f in floors.values() if f is not None),
                 ratios=ratios, ratio=both[0] / both[1] if both[1] > 0 else None,
                 floor_missing=sorted(floor_missing), floor_partial={s: acc[s].no_floor for s in STAGES},
-                evaluation_parts=dict(env=env_s / w, policy=policy_s / w), notes=notes,
+                evaluation_parts=dict(env=env_s / w, policy=policy_s / w, other=other_s / w), notes=notes,
                 core_share=shares, own_cores_s=sum(own.values()))
 
 
@@ -423,9 +432,10 @@ def describe(est: dict[str, Any]) -> list[str]:
                      "a bare forward+backward's GFLOP/s; demos and evaluation: env steps over the raw env's "
                      "steps/s), over the same workers")
         parts = est["evaluation_parts"]
-        if parts["env"] + parts["policy"] > 0:
+        if parts["env"] + parts["policy"] + parts["other"] > 0:
             lines.append(f"    evaluation: {duration(parts['env'])} of env steps in the rollout loop, "
-                         f"{duration(parts['policy'])} of policy calls")
+                         f"{duration(parts['policy'])} of policy calls, {duration(parts['other'])} of the rest "
+                         "(resets, loading streams, records, traces)")
     shared = {s: v for s, v in est["core_share"].items() if v is not None and v < SHARED_BELOW
               and est["jobs"][s] and est["stages"][s] > 0}
     if shared:
