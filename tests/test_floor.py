@@ -282,3 +282,26 @@ def test_a_recorded_demo_set_gives_its_steps_per_skill(pick_demos, tmp_path):
     assert stored["demo_s"]["PickCube"] == 2.0
     steps = stored["demo_skill_steps"]["PickCube"]
     assert len(steps) == 2 and sum(steps) == pytest.approx(np.mean([len(d.actions) for d in pick_demos.demos]))
+
+
+# ---------------------------------------------------------------- busy neighbours
+def test_busy_neighbours_run_for_the_block_and_end_with_it():
+    """validate --measure times a worker's rates beside the run's other workers, busy: the
+    processes are running bare steps once the block starts (each has done one) and are gone
+    after it."""
+    import multiprocessing as mp
+    import time
+
+    import psutil
+
+    cfg = StreamConfig(net=NetConfig(down_dims=(32, 64)))
+    with floor.busy_neighbours(2, cfg, batch=8):
+        procs = [psutil.Process(p.pid) for p in mp.active_children()]
+        assert len(procs) == 2
+        before = [sum(p.cpu_times()[:2]) for p in procs]
+        time.sleep(1.0)
+        busy = [sum(p.cpu_times()[:2]) - b for p, b in zip(procs, before)]
+        assert min(busy) > 0.2, busy  # each computes, not waits (on a machine this shares with others too)
+    assert mp.active_children() == []
+    with floor.busy_neighbours(0):  # one worker: nothing beside it
+        assert mp.active_children() == []

@@ -14,8 +14,11 @@ replaces a provisional value instead of being averaged with it).
   streams below their statistics.
 - **raw env steps/s** (per task): a plain env stepped with a constant action, the best of
   three short runs (``run.floor``).
-- **env steps/s** (per task): a few dozen steps of one env inside the rollout loop, driven
-  by the untrained policy of the task's first cell.
+- **env steps/s** and **an episode's other seconds** (per task): envs of the first cell's
+  batch size (at most ``LOOP_ENVS``) kept from a short episode, then ``LOOP_STEPS`` steps
+  inside the rollout loop under the untrained policy of the task's first cell: the env
+  rate, and the episode's seconds beside its env steps and policy calls (the reset that
+  rebuilds a kept env's scene, the loop's records).
 - **steps per episode** (per task): the step budget (the eval's ``max_steps``, else the
   task's): exact where episodes run to it, an upper bound where they stop at their first
   success (said so in the estimate). Nothing is run for it.
