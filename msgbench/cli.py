@@ -146,6 +146,7 @@ def train(
     import torch
     from rich.progress import Progress
 
+    from msgbench.cache import cache_root
     from msgbench.policy.baselines import BASELINES, baseline_streams, msg_streams
     from msgbench.policy.store import get_stream, stream_path
     from msgbench.policy.stream import StreamConfig
@@ -175,7 +176,7 @@ def train(
         with Progress() as bar:
             for choice in choices:
                 job = bar.add_task(f"skill {choice.skill} {choice.frame}", total=steps)
-                _, cached = get_stream(demos, choice, cfg, train_cfg,
+                _, cached = get_stream(demos, choice, cfg, train_cfg, resume_dir=cache_root() / "training",
                                        progress=lambda done, loss, job=job: bar.update(job, completed=done))
                 bar.update(job, completed=steps, description=f"skill {choice.skill} {choice.frame}"
                            + (" (cached)" if cached else ""))

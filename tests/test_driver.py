@@ -57,6 +57,7 @@ def done_run(tmp_path_factory, pick_demos, demo_cache):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MSGBENCH_CACHE", str(root / "cache"))
         mp.setenv("MSGBENCH_NODE_CACHE", str(root / "node"))
+        mp.setattr("msgbench.policy.train.RESUME_EVERY_S", 0.0)  # each stream saves its state every step
         plan = _plan(root)
         summary = _run(plan, root)
     return root, plan, summary
@@ -78,6 +79,9 @@ def test_an_inline_run_does_every_job_once(done_run):
     assert (summary.done, summary.failed, summary.skipped) == (2, 0, 0)
     trained = _events(plan, root, "stream_trained")
     assert len(trained) == 4 and not _events(plan, root, "retry")
+    # the training states went to the node's cache and were removed with the streams saved
+    assert all(e["resumed_at"] == 0 for e in trained) and (root / "node" / "training").is_dir()
+    assert not list((root / "node" / "training").rglob("*.pt"))
     # each job's CPU and wall seconds, and the share of its cores they make, in the rates
     assert all(0 < e["cpu_seconds"] and e["threads"] >= 1 for e in trained)
     shares = rates.load_rates(root / "cache")[rates.CORE_SHARE]

@@ -108,3 +108,13 @@ def test_a_job_on_a_shared_core_is_named_with_the_time_it_would_take_alone(tmp_p
     est = work_left(suite, tmp_path / "results", cache=cache, workers=2)["estimate"]
     assert est["core_share"]["training"] == pytest.approx(0.875)
     assert not any("share of their cores" in line for line in rates.describe(est))
+
+
+def test_a_resumed_stream_times_the_steps_it_ran(tmp_path):
+    """A stream resumed at step 600 of 800 ran 200 steps in its job's seconds."""
+    job = next(iter(make_plan(load_suite(SMOKE)).stream_jobs.values()))
+    cache = tmp_path / "cache"
+    rates.update_train_rate(job, dict(steps=800, resumed_at=600, seconds=4.0, cpu_seconds=4.0, threads=1), cache)
+    assert rates.load_rates(cache)["train_step_s"] == {"net32x64 h16 batch128": pytest.approx(0.02)}
+    rates.update_train_rate(job, dict(steps=800, resumed_at=800, seconds=1.0, cpu_seconds=1.0, threads=1), cache)
+    assert rates.load_rates(cache)["train_step_s"] == {"net32x64 h16 batch128": pytest.approx(0.02)}

@@ -46,9 +46,11 @@ def stream_path(demos: DemoSet | tuple[str, str], choice: StreamChoice, cfg: Str
 
 def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: TrainConfig, *,
                root: Path | None = None, progress: Callable[[int, float], None] | None = None,
-               held_out: DemoSet | None = None) -> tuple[StreamModel, bool]:
+               held_out: DemoSet | None = None, resume_dir: Path | None = None) -> tuple[StreamModel, bool]:
     """The cached stream for these options, trained now if absent. Returns (model, was_cached).
     ``held_out``: the demos that early stopping (``train.patience``) checks on.
+    ``resume_dir``: where a training saves its state as it goes (``resume_path``), so that
+    one cut short goes on from there; the state is removed once the stream is saved.
 
     Raises:
         CheckpointError: the cached file is damaged (its SHA-256 differs); the message
@@ -62,10 +64,20 @@ def get_stream(demos: DemoSet, choice: StreamChoice, cfg: StreamConfig, train: T
     samples = stream_samples(demos.demos, choice.skill, choice.frame, cfg.horizon, cfg.frame_rule, choice.context)
     held = None if held_out is None else stream_samples(held_out.demos, choice.skill, choice.frame, cfg.horizon,
                                                          cfg.frame_rule, choice.context)
+    resume = None if resume_dir is None else resume_path(resume_dir, path)
     model = train_stream(samples, cfg, train, frame=choice.frame, skill=choice.skill, task=demos.task,
-                         progress=progress, held_out=held)
+                         progress=progress, held_out=held, resume=resume)
     extra = dict(demos=demos.key, seeds=demos.meta.get("seeds"))
-    if held_out is not None:
-        extra.update(held_out=held_out.key, **dataclasses.asdict(model.fit_record))
+    if held_out is not None:  # not where it resumed: the file is the same either way
+        fit = dataclasses.asdict(model.fit_record)
+        extra.update(held_out=held_out.key, **{k: v for k, v in fit.items() if k != "resumed_at"})
     save_stream(model, path, extra=extra)
+    if resume is not None:
+        resume.unlink(missing_ok=True)
     return model, False
+
+
+def resume_path(resume_dir: Path, stream: Path) -> Path:
+    """The file of a stream's training state under ``resume_dir``: named by the stream's
+    file (its task, skill, frame and content key), so a state serves those options alone."""
+    return Path(resume_dir) / stream.parent.name / f"{stream.stem}.training.pt"

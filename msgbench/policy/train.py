@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import logging
 import math
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
 
+from msgbench.atomic import atomic_file
 from msgbench.data.dataset import StreamSamples
 from msgbench.geometry import to_world
 from msgbench.policy import rng
@@ -28,6 +32,9 @@ from msgbench.policy.variance import grouped, variance_table
 SCHEDULES = ("cosine", "constant")
 EARLY_STOP_PATIENCE = 500  # steps; benchmarks/early_stop.py on four tasks (docs/tuning.md); off by default
 EARLY_STOP_MIN_DELTA = 0.01  # the same measurement; 0.02 at patience 200 lost success
+RESUME_EVERY_S = 60.0  # a run cut short loses at most this much of a stream's training
+
+log = logging.getLogger(__name__)
 
 
 class TrainingError(RuntimeError):
@@ -81,11 +88,13 @@ class TrainConfig:
 @dataclasses.dataclass(frozen=True)
 class FitRecord:
     """What one training did: the steps it ran, and with held-out samples the step of the
-    best check and its held-out error (``chunk_error.held_out_error``)."""
+    best check and its held-out error (``chunk_error.held_out_error``); ``resumed_at``: the
+    step its saved state resumed from (0: trained from the start)."""
 
     steps: int
     best_step: int | None = None
     held_out_error: float | None = None
+    resumed_at: int = 0
 
 
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -124,7 +133,8 @@ def build_stream(samples: StreamSamples, cfg: StreamConfig, *, frame: str, skill
 def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, *, frame: str,
                  skill: int, task: str, progress: Callable[[int, float], None] | None = None,
                  held_out: StreamSamples | None = None,
-                 on_check: Callable[[int, float, StreamModel], None] | None = None) -> StreamModel:
+                 on_check: Callable[[int, float, StreamModel], None] | None = None,
+                 resume: Path | None = None, resume_every_s: float | None = None) -> StreamModel:
     """Train one stream on its local-frame samples; returns the EMA model in eval mode, with
     its ``FitRecord`` as ``fit_record``.
 
@@ -133,6 +143,12 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
     ``on_check(step, error, ema)``. The checks draw from their own generator, so the
     weights are those of training without them. With ``train.patience`` the training
     stops at the first check ``patience`` steps past the best one, and returns the best.
+
+    With ``resume`` (a file for this stream's options alone), the training state (weights,
+    EMA, optimiser, generators, the best check) is saved there every ``resume_every_s``
+    seconds (default ``RESUME_EVERY_S``), and a training that finds the file goes on from it: the weights are those of
+    one uninterrupted training, bit for bit. The caller removes the file once the stream
+    is saved; an unreadable one is set aside with a warning and training starts over.
 
     Raises:
         TrainingError: NaN/inf in the data, or a non-finite loss (naming the stream and step).
@@ -157,8 +173,11 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
     M = len(samples)
     vel_weight = torch.tensor([1.0] * 3 + [train.rotation_weight] * 3 + [1.0], dtype=x1.dtype, device=x1.device)
     best = _Best()
-    step = -1
-    for step in range(train.steps):
+    start = _resume(resume, train.steps, model, ema, opt, gen, best) if resume is not None else 0
+    every_s = RESUME_EVERY_S if resume_every_s is None else resume_every_s
+    saved_at = time.monotonic()
+    step = start - 1
+    for step in range(start, train.steps):
         # the draws are the CPU generator's (the same weights on every device), then moved
         idx = rng.randint(M, (train.batch,), generator=gen, device=x1.device)
         z0 = model.prior_sample(samples.obs[idx], samples.gripper_now[idx], generator=gen)
@@ -181,17 +200,53 @@ def train_stream(samples: StreamSamples, cfg: StreamConfig, train: TrainConfig, 
                 pe.lerp_(pm, 1 - train.ema)
             for be, bm in zip(ema.buffers(), model.buffers()):
                 be.copy_(bm)
-        if progress is not None:
-            progress(step + 1, float(loss.detach()))
+        stop = False
         if held_out is not None and ((step + 1) % train.check_every == 0 or step + 1 == train.steps):
             if best.check(step + 1, ema, held_out, on_check, train.min_delta, keep=train.patience is not None):
-                if train.patience is not None and step + 1 - best.step >= train.patience:
-                    break
+                stop = train.patience is not None and step + 1 - best.step >= train.patience
+        if resume is not None and not stop and step + 1 < train.steps and time.monotonic() - saved_at >= every_s:
+            _save_state(resume, step + 1, model, ema, opt, gen, best)
+            saved_at = time.monotonic()
+        if progress is not None:
+            progress(step + 1, float(loss.detach()))
+        if stop:
+            break
     if train.patience is not None:
         ema.load_state_dict(best.state)
     ema.fit_record = FitRecord(steps=step + 1, best_step=best.step if held_out is not None else None,
-                               held_out_error=best.error if held_out is not None else None)
+                               held_out_error=best.error if held_out is not None else None, resumed_at=start)
     return ema.eval()
+
+
+def _save_state(path: Path, step: int, model, ema, opt, gen: torch.Generator, best: _Best) -> None:
+    """The training state after ``step`` steps, written atomically (a reader never sees half a file)."""
+    state = dict(step=step, model=model.state_dict(), ema=ema.state_dict(), opt=opt.state_dict(),
+                 gen=gen.get_state(), torch_rng=torch.get_rng_state(),
+                 best=dict(step=best.step, error=best.error, state=best.state))
+    with atomic_file(path) as tmp:
+        torch.save(state, tmp)
+
+
+def _resume(path: Path, steps: int, model, ema, opt, gen: torch.Generator, best: _Best) -> int:
+    """Load the state saved at ``path`` into the training's objects; the step to go on from
+    (0 without a file, or with one that cannot be read, which is renamed ``*.bad``)."""
+    if not path.exists():
+        return 0
+    try:
+        state = torch.load(path, weights_only=True)
+        if not 0 < int(state["step"]) < steps or not {"model", "ema", "opt", "gen", "torch_rng", "best"} <= set(state):
+            raise ValueError(f"step {state['step']} of {steps}, or parts missing")
+    except Exception as e:  # a damaged file: start over rather than fail the stream
+        log.warning("training state %s cannot be resumed (%s); training from the start", path, e)
+        path.replace(path.with_name(path.name + ".bad"))
+        return 0
+    model.load_state_dict(state["model"])
+    ema.load_state_dict(state["ema"])
+    opt.load_state_dict(state["opt"])
+    gen.set_state(state["gen"])
+    torch.set_rng_state(state["torch_rng"])
+    best.step, best.error, best.state = state["best"]["step"], state["best"]["error"], state["best"]["state"]
+    return int(state["step"])
 
 
 class _Best:

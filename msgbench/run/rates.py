@@ -159,7 +159,10 @@ def update_train_rate(job, info: dict[str, Any], cache: Path | None = None) -> N
     if not info.get("steps"):
         return
     rates = load_rates(cache)
-    _mix(rates, ("train_step_s", train_class(job.cfg, job.train)), info["seconds"] / info["steps"])
+    run = info["steps"] - info.get("resumed_at", 0)  # the steps this job ran: the seconds are theirs
+    if run < 1:
+        return
+    _mix(rates, ("train_step_s", train_class(job.cfg, job.train)), info["seconds"] / run)
     _mix_share(rates, "training", info)
     if job.train.patience is not None and info.get("budget"):  # where early stopping ends, per task
         _mix(rates, ("train_stop_fraction", job.demos.task.name), info["steps"] / info["budget"])

@@ -92,11 +92,15 @@ def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1,
     train = job.train_config(m)
     t0, c0 = time.perf_counter(), time.process_time()
     with tempfile.TemporaryDirectory(prefix="msgbench-stream-") as root:
-        model, _ = get_stream(demos, job.choice, job.cfg, train, root=Path(root), held_out=held_out)
+        # the training state goes to the node's cache, which outlives the job: a run cut
+        # short (Ctrl-C, the machine's session ending) resumes the stream where it was
+        model, _ = get_stream(demos, job.choice, job.cfg, train, root=Path(root), held_out=held_out,
+                              resume_dir=node_cache() / "training")
         path = job.path(m, Path(root))
         blob = path.read_bytes()
     fit = model.fit_record
-    info = dict(samples=m, steps=fit.steps, budget=train.steps, seconds=time.perf_counter() - t0,
+    info = dict(samples=m, steps=fit.steps, resumed_at=fit.resumed_at, budget=train.steps,
+                seconds=time.perf_counter() - t0,
                 cpu_seconds=time.process_time() - c0, threads=threads)
     if fit.best_step is not None:
         info.update(best_step=fit.best_step, held_out_error=fit.held_out_error)
