@@ -204,17 +204,18 @@ def _csv(values: list[str] | None) -> list[str] | None:
     return [v for item in values for v in item.split(",") if v]
 
 
-def _overrides(tasks, seeds, episodes, batch=None) -> dict:
+def _overrides(tasks, seeds, episodes, batch=None, demos=None) -> dict:
     """The command line's quick-subset options, as suite overrides."""
     overrides: dict = {}
     if tasks:
         overrides["tasks"] = _csv(tasks)
-    if seeds:
-        try:
-            overrides["seeds"] = [int(v) for v in _csv(seeds)]
-        except ValueError:
-            typer.echo(f"error: --seeds takes integers, got {seeds}", err=True)
-            raise typer.Exit(2) from None
+    for flag, values in (("seeds", seeds), ("demos", demos)):
+        if values:
+            try:
+                overrides[flag] = [int(v) for v in _csv(values)]
+            except ValueError:
+                typer.echo(f"error: --{flag} takes integers, got {','.join(values)}", err=True)
+                raise typer.Exit(2) from None
     if episodes:
         overrides["eval"] = {"episodes": episodes}
     if batch:
@@ -225,14 +226,14 @@ def _overrides(tasks, seeds, episodes, batch=None) -> dict:
 RESULTS_OPTION = typer.Option("results", "--results", help="folder of all suites' results")
 
 
-def _run_command(suite: str, tasks, seeds, episodes, batch) -> str:
+def _run_command(suite: str, tasks, seeds, episodes, batch, demos=None) -> str:
     """The command that chose a run's cells, as a user would retype it (recorded in every
     cell, so a report can say which command made its numbers). Where and how fast it ran
     (--workers, --threads, --address, --results) leaves the numbers alone and is not part of it."""
     import shlex
 
     args = ["msgbench", "run", suite]
-    for flag, values in (("--tasks", tasks), ("--seeds", seeds)):
+    for flag, values in (("--tasks", tasks), ("--demos", demos), ("--seeds", seeds)):
         if values:
             args += [flag, ",".join(_csv(values))]
     for flag, value in (("--episodes", episodes), ("--batch", batch)):
@@ -249,6 +250,7 @@ def validate(
                                   '"floor_s", "floors_s", "ratios", "floor_not_measured", "evaluation_parts_s", '
                                   '"notes", "core_share", "own_cores_s", "workers", "measured"}'),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
+    demos: list[str] = typer.Option(None, "--demos", help="only these demo counts"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
     batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch)"),
@@ -275,7 +277,7 @@ def validate(
     """
     import json
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))  # before torch is imported
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch, demos))  # before torch is imported
     from msgbench.run.rates import describe
     from msgbench.run.status import work_left
 
@@ -313,6 +315,7 @@ def run(
     threads: int = typer.Option(None, "--threads", min=1,
                                 help="torch threads per worker (default: cores // workers locally, 1 on a cluster)"),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (repeat or comma-separate)"),
+    demos: list[str] = typer.Option(None, "--demos", help="only these demo counts"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="evaluation episodes per cell"),
     batch: int = typer.Option(None, "--batch", min=1, help="episodes run together per worker (eval.batch; "
@@ -334,8 +337,8 @@ def run(
 
     from msgbench.run.lock import LockHeld, RunLock
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch))
-    command = _run_command(suite, tasks, seeds, episodes, batch)
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, batch, demos))
+    command = _run_command(suite, tasks, seeds, episodes, batch, demos)
     try:  # one writer per results folder, from before the first step to the end
         lock = RunLock(results / s.name).acquire(command=command)
     except LockHeld as e:
@@ -373,13 +376,14 @@ def run(
 def status(
     suite: str = typer.Argument(..., help="suite file or name"),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (as given to run)"),
+    demos: list[str] = typer.Option(None, "--demos", help="only these demo counts (as given to run)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds (as given to run)"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
     results: Path = RESULTS_OPTION,
 ) -> None:
     """Progress of a suite, read from its results files alone (no Ray, no simulator).
 
-    Give the same --tasks/--seeds/--episodes as to `msgbench run`: episodes are part of
+    Give the same --tasks/--demos/--seeds/--episodes as to `msgbench run`: episodes are part of
     a cell's key, so a 20-episode run is not progress on a 30-episode suite. Says which
     run, if any, is writing the results now (status never waits for it).
     """
@@ -388,7 +392,7 @@ def status(
     from msgbench.suite.plan import make_plan
     from msgbench.term import make_console
 
-    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes))
+    s = _suite_or_exit(suite, results, _overrides(tasks, seeds, episodes, demos=demos))
     console = make_console()
     print_status(make_plan(s), results / s.name, console)
     running = holder(results / s.name)
@@ -402,6 +406,7 @@ def report(
     results: Path = RESULTS_OPTION,
     out: Path = typer.Option("reports", "--out", help="folder for <suite>.md and <suite>.html"),
     tasks: list[str] = typer.Option(None, "--tasks", help="only these tasks (as given to run)"),
+    demos: list[str] = typer.Option(None, "--demos", help="only these demo counts (as given to run)"),
     seeds: list[str] = typer.Option(None, "--seeds", help="only these seeds (as given to run)"),
     episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
     against: str = typer.Option(None, "--against", help="another suite's results (name or file, under "
@@ -411,7 +416,7 @@ def report(
 
     Success rates with 95% intervals, mean +- std over seeds, composer x weighting,
     ablation deltas and data scaling. Works on a partial run; missing and failed cells
-    are marked. Without --tasks/--seeds/--episodes it reports what the last run of the
+    are marked. Without --tasks/--demos/--seeds/--episodes it reports what the last run of the
     suite ran (its subset included); with them, that subset of the suite file. With
     --against OTHER (for example the same table in another demo style or at another
     level), it adds each method's success minus OTHER's, and each MSG variant's gap over
@@ -423,9 +428,9 @@ def report(
     from msgbench.report.tables import Results, commit_lines
     from msgbench.suite.plan import make_plan
 
-    overrides = _overrides(tasks, seeds, episodes)
+    overrides = _overrides(tasks, seeds, episodes, demos=demos)
     if overrides and not suite:
-        typer.echo("error: --tasks, --seeds and --episodes need a suite", err=True)
+        typer.echo("error: --tasks, --demos, --seeds and --episodes need a suite", err=True)
         raise typer.Exit(2)
     if against and not suite:
         typer.echo("error: --against needs a suite to compare with it", err=True)

@@ -99,3 +99,24 @@ def test_the_recorded_run_command_holds_what_chose_the_cells():
     assert (_run_command("suites/my suite.yaml", ["PickCube,StackCube", "PlugCharger"], ["0"], 30, 8)
             == "msgbench run 'suites/my suite.yaml' --tasks PickCube,StackCube,PlugCharger --seeds 0"
                " --episodes 30 --batch 8")
+    assert (_run_command("suites/scaling.yaml", None, ["1"], None, None, ["5", "10,20"])
+            == "msgbench run suites/scaling.yaml --demos 5,10,20 --seeds 1")
+
+
+def test_demos_picks_the_demo_counts_a_command_works_on(tmp_path):
+    """--demos, as --seeds, narrows validate/run/status/report to some of the suite's demo
+    counts, and refuses what is not an integer."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from msgbench.cli import app
+
+    args = ["validate", "suites/scaling.yaml", "--json", "--results", str(tmp_path), "--tasks", "PickCube",
+            "--seeds", "0"]
+    whole = CliRunner().invoke(app, args)
+    some = CliRunner().invoke(app, [*args, "--demos", "5,20"])
+    assert whole.exit_code == 0 and some.exit_code == 0, whole.output + some.output
+    assert (json.loads(whole.stdout)["cells"], json.loads(some.stdout)["cells"]) == (20, 10)
+    bad = CliRunner().invoke(app, ["status", "suites/scaling.yaml", "--demos", "five", "--results", str(tmp_path)])
+    assert bad.exit_code == 2 and "--demos takes integers, got five" in bad.output
