@@ -49,24 +49,32 @@ def success_bars(r, demos: int, path: Path) -> Path | None:
 
 
 def scaling(df: pd.DataFrame, path: Path, budget: str) -> Path | None:
-    """The data-scaling figure (the paper's Fig. 7): success vs demos, per task."""
+    """The data-scaling figure (the paper's Fig. 7): success vs demos, per task. Methods are
+    dodged a little along the (log) demo axis, so equal points do not hide each other."""
+    import textwrap
+
+    from matplotlib.ticker import NullFormatter
+
     if df.empty:
         return None
     plt = _plt()
-    tasks = list(dict.fromkeys(df["task"]))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+    tasks, methods = list(dict.fromkeys(df["task"])), list(dict.fromkeys(df["method"]))
+    counts = sorted(set(df["demos"]))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for label, g in df[df["task"] == task].groupby("method", sort=False):
-            ax.errorbar(g["demos"], g["success"], yerr=[g["success"] - g["lo"], g["hi"] - g["success"]],
+            dodge = 1.04 ** (methods.index(label) - (len(methods) - 1) / 2)
+            ax.errorbar(g["demos"] * dodge, g["success"], yerr=[g["success"] - g["lo"], g["hi"] - g["success"]],
                         marker="o", capsize=3, label=label)
         ax.set_xscale("log")
-        ax.set_xticks(sorted(set(df["demos"])), [str(n) for n in sorted(set(df["demos"]))])
+        ax.set_xticks(counts, [str(n) for n in counts])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_ylim(0, 1.05)
         ax.set_xlabel("demos")
         ax.set_title(task)
-    axes[0][0].set_ylabel("success")
+    axes[0][0].set_ylabel("success (95% Wilson intervals)")
     axes[0][-1].legend(fontsize=7)
-    fig.suptitle(f"data scaling; {budget}", fontsize=9)
+    fig.suptitle(textwrap.fill(f"data scaling; {budget}", width=int(60 * len(tasks))), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
