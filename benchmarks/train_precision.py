@@ -14,7 +14,7 @@ on the same inputs:
   minus it);
 - ``fused AdamW``: ``AdamW(fused=True)``.
 
-Every variant but ``foreach`` AdamW changes the weights a stream ends with, so keeping one
+Every variant other than float32 changes the weights a stream ends with, so keeping one
 retrains every stream (a ``TRAIN_VERSION`` bump) and needs the success check of
 ``docs/tuning.md``; this script measures only whether it pays.
 """

@@ -1,6 +1,7 @@
 """A training cut short goes on from its saved state: the weights are those of one
 uninterrupted training, bit for bit, with and without early stopping; a damaged state is
-set aside and training starts over; a suite's stream job leaves no state behind."""
+set aside and training starts over; get_stream removes the state once the stream is saved
+(a whole run leaving none behind: tests/test_driver.py)."""
 
 import pytest
 import torch
