@@ -59,7 +59,7 @@ def streams_for(spec, demos, method: Method, train: TrainConfig):
 def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
     """The cell's episodes in batches of ``batch`` (envs made once, reused by later batches)."""
     t0 = time.perf_counter()
-    envs, episodes, timing, setup = None, [], LoopTiming(), 0.0
+    envs, episodes, timing, setup, teardown = None, [], LoopTiming(), 0.0, 0.0
     try:
         for start in range(0, len(seeds), batch):
             part = seeds[start:start + batch]
@@ -70,12 +70,14 @@ def run_cell(spec, policy, seeds, batch: int, cfg: RolloutConfig) -> dict:
                 envs = make_envs(spec, len(part))
                 setup += time.perf_counter() - ts
             episodes += run_episodes(spec, envs, policy, part, cfg, timing=timing)
+        wall = time.perf_counter() - t0  # closing the envs left out: a worker keeps them (run.stages.EnvPool)
     finally:
         if envs is not None:
+            tc = time.perf_counter()
             envs.close()
-    wall = time.perf_counter() - t0
+            teardown = time.perf_counter() - tc
     steps = sum(ep.steps for ep in episodes)
-    return dict(seconds=wall, setup_seconds=setup, loop_steps_per_s=steps / (wall - setup),
+    return dict(seconds=wall, setup_seconds=setup, teardown_seconds=teardown, loop_steps_per_s=steps / (wall - setup),
                 episodes_per_s=len(episodes) / wall, steps=steps, steps_per_s=steps / wall,
                 success=sum(ep.success for ep in episodes) / len(episodes), episodes=episodes,
                 timing=dataclasses.asdict(timing))

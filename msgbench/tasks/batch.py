@@ -25,11 +25,12 @@ Reader = Callable[..., torch.Tensor]  # env -> (n, 7) world poses of its n sub-s
 
 @contextlib.contextmanager
 def scene_builds() -> Iterator[None]:
-    """Around building ManiSkill scenes (making envs, ``reconfigure`` resets): ManiSkill
-    calls ``gc.collect()`` for every scene it builds, which scans every live Python object
-    and was 60 % of making an env. Freezing what is alive first limits those collections to
-    the new objects (measured: 0.34 -> 0.10 s an env, 0.29 -> 0.07 s a reconfigure, 10
-    StackCube envs). Unfrozen afterwards, so later collections see everything again."""
+    """Around building ManiSkill scenes (making envs, ``reconfigure`` resets) and closing
+    them: ManiSkill calls ``gc.collect()`` for every scene it builds or clears, which scans
+    every live Python object and was 60 % of making an env. Freezing what is alive first
+    limits those collections to the new objects (measured: 0.34 -> 0.10 s an env, 0.29 ->
+    0.07 s a reconfigure, 10 StackCube envs; 0.60 -> 0.06 s closing one beside 2 million
+    live objects). Unfrozen afterwards, so later collections see everything again."""
     gc.collect()
     gc.freeze()
     try:
@@ -92,8 +93,11 @@ class CpuEnvs:
         return torch.cat([reader(env) for env in envs], 0)
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
+        # closing clears each scene with the same gc.collect as a build: unfrozen, it scans the
+        # whole process for every env (about 0.2 s each in an evaluation worker)
+        with scene_builds():
+            for env in self.envs:
+                env.close()
 
     def _check(self, n: int, what: str) -> None:
         if n != self.num_envs:
