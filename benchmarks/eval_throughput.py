@@ -9,8 +9,9 @@ are trained once on 10 demos (or reused from the stream cache). For each task an
 same validation seeds run serially (one env, B=1) and in batches of B, through the
 production policy builder (``run.stages.build_policy``, float64 streams) and the
 production loop (``tasks.rollout.run_episodes``). Timings include making and resetting
-the envs, as a cell pays them. In the same run the raw env is stepped with a fixed action
-(no policy), for the loop / raw env steps/s ratio. What it measures also refreshes the
+the envs, as a cell pays them; closing them is left out, since a worker keeps its envs. In
+the same run the raw env is stepped with a fixed action (no policy; the best of three
+300-step runs), for the loop / raw env steps/s ratio. What it measures also refreshes the
 rates that ``msgbench validate`` estimates from (``run.rates``), at each batch size. With ``--json`` the last line holds
 every figure, and the ratios ``speedup_<method>_b<B>`` (batched over serial episodes/s),
 ``loop_over_raw_<method>_b<B>`` (env steps/s through the loop, making the envs left out,
@@ -103,7 +104,7 @@ def main() -> None:
         cfg = RolloutConfig(stop_on_success=True,
                             skill_timeouts=skill_timeouts([d.skill for d in demos.demos], spec.n_skills))
         envs = make_envs(spec, 1)  # the env the loop drives (made as evaluation makes it)
-        raw = raw_steps(envs.envs[0], 300, seeds[0])
+        raw = max(raw_steps(envs.envs[0], 300, seed) for seed in seeds[:3])  # best of 3: one sample is noisy
         envs.close()
         rows = figures["tasks"][task] = {"raw_env_steps_per_s": raw}
         print(f"{task}: raw env {raw:.0f} steps/s; {args.episodes} validation episodes a cell", flush=True)
