@@ -289,3 +289,55 @@ def test_a_suite_against_another_pairs_methods_and_gaps_on_shared_scenes(tmp_pat
     partial = against_table(ra, Results(make_plan(half[0]), half[1]), 10)
     assert partial.loc[of, "PickCube"].startswith("-0.30 [")
     assert partial.loc[of, "OpenDrawer"] == partial.loc[of, "all tasks"] == "–"
+
+
+TAB2 = """\
+name: tab2
+tasks: [PickCube]
+demos: [10]
+seeds: [0, 1]
+methods:
+  - grid:
+      composer: [mcmc, ensemble, flow]
+      weighting: [exponential, logvar_6d, logvar_2d]
+eval: {episodes: 20}
+"""
+# successes out of 20 per (composer, weighting); the first k scenes succeed, so a pair's
+# differences are 1 on the scenes between the two counts and 0 elsewhere
+TAB2_WINS = {("ensemble", "exponential"): 8, ("flow", "exponential"): 12, ("mcmc", "exponential"): 18,
+             ("ensemble", "logvar_6d"): 10, ("flow", "logvar_6d"): 10, ("mcmc", "logvar_6d"): 14,
+             ("ensemble", "logvar_2d"): 20, ("flow", "logvar_2d"): 20, ("mcmc", "logvar_2d"): 20}
+
+
+def test_composer_and_2d_deltas_are_paired_known_answers(tmp_path):
+    from msgbench.report.tables import composer_delta_table, weighting_2d_table
+
+    path = tmp_path / "tab2.yaml"
+    path.write_text(TAB2)
+    suite = load_suite(path)
+    plan = make_plan(suite)
+    suite_dir = tmp_path / "results" / "tab2"
+    for cell in plan.cells:
+        wins = TAB2_WINS[(cell.method.composer, cell.method.weighting)]
+        rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins, steps=50, wall_time=1.0,
+                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
+        write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    r = Results(plan, suite_dir)
+    comp = composer_delta_table(r, 10)
+    # composers in ensemble, flow, flow + MCMC order, whatever the suite's order
+    assert list(comp.columns) == ["flow vs ensemble", "flow + MCMC vs flow"]
+    assert list(comp.index) == ["exponential", "logvar_6d", "logvar_2d"]
+    assert comp.loc["exponential", "flow vs ensemble"].startswith("+0.20 [")
+    assert comp.loc["exponential", "flow + MCMC vs flow"].startswith("+0.30 [")
+    lo, hi = (float(x) for x in comp.loc["exponential", "flow + MCMC vs flow"].split("[")[1].rstrip("]").split(","))
+    assert 0 < lo < 0.30 < hi < 0.6  # 6 of 20 scenes apart in both seeds: clear of 0
+    # equal counts on the same scenes: no difference on any scene, Newcombe's interval around 0
+    lo, hi = (float(x) for x in comp.loc["logvar_6d", "flow vs ensemble"].split("[")[1].rstrip("]").split(","))
+    assert comp.loc["logvar_6d", "flow vs ensemble"].startswith("+0.00 [") and lo < 0 < hi
+    two = weighting_2d_table(r, 10)
+    assert list(two.index) == ["logvar_2d vs logvar_6d"]
+    assert list(two.columns) == ["ensemble", "flow", "flow + MCMC"]
+    assert two.loc["logvar_2d vs logvar_6d", "ensemble"].startswith("+0.50 [")
+    assert two.loc["logvar_2d vs logvar_6d", "flow + MCMC"].startswith("+0.30 [")
+    md_path, _ = write_report(suite, suite_dir, tmp_path / "reports")
+    assert "## Composer x weighting: paired differences (10 demos)" in md_path.read_text()

@@ -21,6 +21,7 @@ from msgbench.report.tables import (
     baseline_delta_table,
     command_lines,
     commit_lines,
+    composer_delta_table,
     composer_weighting_table,
     frame_error_table,
     gap_change_table,
@@ -30,6 +31,7 @@ from msgbench.report.tables import (
     scaling_claims,
     scaling_data,
     transfer_table,
+    weighting_2d_table,
 )
 from msgbench.results import retry_counts
 from msgbench.suite.plan import make_plan
@@ -135,7 +137,16 @@ def _composer_weighting_sections(r: Results, n: int) -> list[Section]:
     cw = composer_weighting_table(r, n)
     if cw is None:
         return []
-    return [(f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), [])]
+    out = [(f"Composer x weighting ({n} demos, mean over tasks)", markdown_table(cw, "weighting"), [])]
+    tables = [markdown_table(t, "weighting") for t in (composer_delta_table(r, n), weighting_2d_table(r, n))
+              if t is not None]
+    if tables:
+        out.append((f"Composer x weighting: paired differences ({n} demos)",
+                    "Success of one variant minus another's, paired on the evaluation scenes, over the suite's "
+                    "tasks, with a bootstrap 95% interval: each composer against the one before it under the "
+                    "same weighting, and each 2D weighting against its 6D twin under the same composer.\n\n"
+                    + "\n\n".join(tables), []))
+    return out
 
 
 def _ablation_sections(r: Results, n: int) -> list[Section]:

@@ -236,6 +236,49 @@ def composer_weighting_table(r: Results, demos: int) -> pd.DataFrame | None:
     return pd.DataFrame.from_dict(out, orient="index")
 
 
+def _tab2_grid(r: Results) -> tuple[list[str], list[str]]:
+    """The composers (in COMPOSER_RULES order) and weightings (in the suite's) of Tab. II's cells."""
+    ms = [m for m in r.methods.values() if _default_msg(m)]
+    composers = sorted(dict.fromkeys(m.composer for m in ms), key=list(COMPOSER_RULES).index)
+    return composers, list(dict.fromkeys(m.weighting for m in ms))
+
+
+def _pair_text(r: Results, a: Method, b: Method, demos: int) -> str:
+    """a minus b over the suite's tasks (paired), or empty where the suite lacks one of them."""
+    la, lb = a.label(), b.label()
+    return _delta_text(r, la, lb, r.tasks, demos) if la in r.methods and lb in r.methods else ""
+
+
+def composer_delta_table(r: Results, demos: int) -> pd.DataFrame | None:
+    """Per weighting, each composer minus the one before it (ensemble, flow, flow + MCMC),
+    paired on the evaluation scenes over the suite's tasks: whether Tab. II separates its
+    composers, not only where their means fall."""
+    composers, weightings = _tab2_grid(r)
+    pairs = list(zip(composers, composers[1:]))
+    if not pairs:
+        return None
+    title = lambda c: COMPOSER_RULES[c].title  # noqa: E731
+    out = {w: {f"{title(b)} vs {title(a)}": _pair_text(r, Method(composer=b, weighting=w),
+                                                        Method(composer=a, weighting=w), demos)
+               for a, b in pairs}
+           for w in weightings}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def weighting_2d_table(r: Results, demos: int) -> pd.DataFrame | None:
+    """Per composer, each 2D weighting minus its 6D twin (logvar, particle), paired as above:
+    the paper's small, consistent edge of 2D."""
+    composers, weightings = _tab2_grid(r)
+    twins = [(w, w[:-2] + "6d") for w in weightings if w.endswith("_2d") and w[:-2] + "6d" in weightings]
+    if not twins:
+        return None
+    out = {f"{w2} vs {w6}": {COMPOSER_RULES[c].title: _pair_text(r, Method(composer=c, weighting=w2),
+                                                                 Method(composer=c, weighting=w6), demos)
+                             for c in composers}
+           for w2, w6 in twins}
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
 def ablation_base(m: Method) -> Method | None:
     """The method an ablation is measured against: the same composer and weighting with
     every option at its default, or the composer its rule names (``COMPOSER_RULES``): as in
