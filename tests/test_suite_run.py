@@ -136,7 +136,9 @@ def test_each_stream_trained_once_and_shared(ci_run):
                 used[key] = used.get(key, 0) + 1
     assert set(used) == set(trained)
     assert sum(used.values()) == 2 + 3 * 4  # object_frame uses 2, each MSG method all 4
-    assert cached >= set(trained)  # the resumed run reused what the killed one trained
+    # the resumed run reused what the killed one trained (a stream still training at the
+    # kill is trained, from its saved state, by the resumed run)
+    assert _finished(ci_run["before"], "stream_trained") <= cached
     paths = {e["path"] for e in events if e["event"] == "stream_trained"}
     assert all(Path(p).is_file() and str(ci_run["cache"]) in p for p in paths)
 
