@@ -187,19 +187,27 @@ SCALING_RATES = {("global frame", 5): 0.1, ("global frame", 50): 0.5, ("object f
                  ("object frame", 50): 0.7, ("MSG ensemble", 5): 0.5, ("MSG ensemble", 50): 0.7}
 
 
-def test_scaling_claims_state_both_paper_claims_with_paired_intervals(tmp_path):
-    from msgbench.report.tables import scaling_claims
-
-    path = tmp_path / "fig7.yaml"
-    path.write_text(SCALING)
+def _first_k_succeed(tmp_path, text: str, name: str, wins_of):
+    """A suite from ``text`` whose every cell's first ``wins_of(cell)`` scenes succeed:
+    (suite, plan, results folder)."""
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(text)
     suite = load_suite(path)
     plan = make_plan(suite)
-    suite_dir = tmp_path / "results" / "fig7"
+    suite_dir = tmp_path / "results" / name
     for cell in plan.cells:
-        wins = round(SCALING_RATES[(cell.method.label(), cell.n_demos)] * 20)
+        wins = wins_of(cell)
         rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins, steps=50, wall_time=1.0,
                      skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
         write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    return suite, plan, suite_dir
+
+
+def test_scaling_claims_state_both_paper_claims_with_paired_intervals(tmp_path):
+    from msgbench.report.tables import scaling_claims
+
+    suite, plan, suite_dir = _first_k_succeed(tmp_path, SCALING, "fig7",
+                                              lambda c: round(SCALING_RATES[(c.method.label(), c.n_demos)] * 20))
     claims = scaling_claims(Results(plan, suite_dir))
     assert (claims.fewest, claims.most) == (5, 50)
     row = claims.against_global.loc["MSG ensemble at 5 vs global frame at 50"]
@@ -312,16 +320,8 @@ TAB2_WINS = {("ensemble", "exponential"): 8, ("flow", "exponential"): 12, ("mcmc
 def test_composer_and_2d_deltas_are_paired_known_answers(tmp_path):
     from msgbench.report.tables import composer_delta_table, weighting_2d_table
 
-    path = tmp_path / "tab2.yaml"
-    path.write_text(TAB2)
-    suite = load_suite(path)
-    plan = make_plan(suite)
-    suite_dir = tmp_path / "results" / "tab2"
-    for cell in plan.cells:
-        wins = TAB2_WINS[(cell.method.composer, cell.method.weighting)]
-        rows = [dict(episode=k, seed=s, success=k < wins, success_at_end=k < wins, steps=50, wall_time=1.0,
-                     skill_timeouts=[]) for k, s in enumerate(cell.eval_seeds)]
-        write_cell(suite_dir, cell, dict(episodes=rows), 10.0)
+    suite, plan, suite_dir = _first_k_succeed(tmp_path, TAB2, "tab2",
+                                              lambda c: TAB2_WINS[(c.method.composer, c.method.weighting)])
     r = Results(plan, suite_dir)
     comp = composer_delta_table(r, 10)
     # composers in ensemble, flow, flow + MCMC order, whatever the suite's order
