@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from types import SimpleNamespace
 
 import torch
 from torch import nn
@@ -26,7 +25,7 @@ from msgbench.policy.baselines import msg_streams
 from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import build_stream
 from msgbench.run.stages import EVAL_DTYPE, build_policy
-from msgbench.suite.schema import Method
+from msgbench.suite.schema import EvalOptions, Method
 from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
 
@@ -64,9 +63,8 @@ def main() -> None:
     print(f"{spec.name}, network {cfg.net.down_dims}, float64, one thread; CPU s per call (best of {args.repeats})")
     print(f"  {'composer':<9} {'rows':>4} {'torch conv':>10} {'product':>8} {'ratio':>6} {'max diff':>9}")
     for composer in ("ensemble", "flow", "mcmc"):
-        cell = SimpleNamespace(method=Method(composer=composer, weighting="exponential"), seed=0,
-                               eval=SimpleNamespace(exec_horizon=8))
-        policy = build_policy(cell, skills, demos)
+        policy = build_policy(Method(composer=composer, weighting="exponential"), skills, demos, seed=0,
+                              exec_horizon=EvalOptions().exec_horizon)
         for rows in args.rows:
             held = {f: start.expand(rows, 7).clone() for f in frames}
             network.Conv1d.forward = TORCH

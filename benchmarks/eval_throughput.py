@@ -37,7 +37,7 @@ from msgbench.policy.stream import StreamConfig
 from msgbench.policy.train import TrainConfig
 from msgbench.run import rates
 from msgbench.run.stages import EVAL_DTYPE, build_policy
-from msgbench.suite.schema import EvalOptions, Method, ModelOptions
+from msgbench.suite.schema import Method, ModelOptions
 from msgbench.tasks.env import make_envs
 from msgbench.tasks.recording import get_demos
 from msgbench.tasks.registry import get_task
@@ -113,8 +113,7 @@ def main() -> None:
         for name in args.methods:
             method = Method(**METHODS[name])
             skills = streams_for(spec, demos, method, train)
-            cell = SimpleNamespace(method=method, seed=0, eval=EvalOptions(exec_horizon=cfg.exec_horizon))
-            policy = build_policy(cell, skills, demos)
+            policy = build_policy(method, skills, demos, seed=0, exec_horizon=cfg.exec_horizon)
             serial = None
             for batch in [1, *[b for b in args.batches if b <= args.episodes]]:
                 r = run_cell(spec, policy, seeds, batch, cfg)

@@ -37,10 +37,10 @@ def _run(args, cache, timeout=600, check=True):
     return proc
 
 
-def _kill_group(proc: subprocess.Popen, sig=signal.SIGKILL) -> None:
-    """End the process we started and everything in its session (its local Ray)."""
+def _kill_group(proc: subprocess.Popen) -> None:
+    """Kill -9 the process we started and everything in its session (its local Ray)."""
     try:
-        os.killpg(proc.pid, sig)
+        os.killpg(proc.pid, signal.SIGKILL)
     except ProcessLookupError:
         pass
     proc.wait(timeout=60)
@@ -234,20 +234,34 @@ def _free_port() -> int:
 
 def _ray_node(args: list[str], env: dict) -> subprocess.Popen:
     """``ray start --block`` with ``args``: a Ray node in a session of its own, ended by
-    ending that session (``_kill_group``)."""
+    ``_stop_node``."""
     ray_bin = Path(sys.executable).parent / "ray"
     return subprocess.Popen([str(ray_bin), "start", "--block", "--node-ip-address=127.0.0.1", "--num-cpus=1",
                              "--disable-usage-stats", *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 
+def _stop_node(node: subprocess.Popen) -> None:
+    """SIGTERM to ``ray start`` alone, as ``ray stop`` does: it ends its node's processes in
+    about a second (the whole session signalled at once takes about 30 s), then kill
+    whatever of that session is left."""
+    try:
+        node.send_signal(signal.SIGTERM)
+        node.wait(timeout=60)
+    finally:
+        _kill_group(node)
+
+
 def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci_run, tmp_path):
     """A head and a second node (`ray start --head`, `ray start --address`), each with a
-    node-local cache of its own, and the ci suite run on them with --address from a cache
-    holding only its demos: each stream is trained once, the artefacts reach the second
-    node's cache verified, and every cell's episodes equal the local run's."""
+    node-local cache of its own, and the ci suite's MSG ensemble cell (all four of its
+    streams; the other cells would add time, not checks) run on them with --address from a
+    cache holding only its demos: each stream is trained once, the artefacts reach the
+    second node's cache verified, and the cell's episodes equal the local run's."""
     import shutil
 
+    suite = tmp_path / "ci.yaml"  # named ci: its cell is the local run's, by key
+    suite.write_text(f"extends: {REPO / 'suites' / 'ci.yaml'}\nmethods: [msg:ensemble:exponential]\n")
     port = _free_port()
     cache = tmp_path / "cache"
     shutil.copytree(ci_run["cache"] / "demos", cache / "demos")
@@ -264,12 +278,12 @@ def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci
                 break
         assert second.poll() is None, second.stdout.read().decode()
         results = tmp_path / "results"
-        proc = _run(["run", "suites/ci.yaml", "--results", str(results), "--no-progress",
+        proc = _run(["run", str(suite), "--results", str(results), "--no-progress",
                      "--address", f"127.0.0.1:{port}"], cache, timeout=600)
     finally:
         for node in (second, head):
             if node is not None:
-                _kill_group(node, signal.SIGTERM)
+                _stop_node(node)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     events = read_events(results / "ci")
     assert next(e for e in events if e["event"] == "run_start")["address"] == f"127.0.0.1:{port}"
@@ -282,10 +296,11 @@ def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci
         verify_folder(folder, "")
     for stream in (nodes[1] / "streams").rglob("*.safetensors"):
         assert stream.read_bytes() == (cache / stream.relative_to(nodes[1])).read_bytes()
-    # cell by cell, the same episodes as the local run
+    # the same episodes as the local run's cell of that method
     local = pd.read_parquet(ci_run["dir"] / "table.parquet").set_index("key")
     remote = pd.read_parquet(results / "ci" / "table.parquet").set_index("key")
-    assert set(remote.index) == set(local.index) and set(remote["status"]) == {"done"}
+    assert len(remote) == 1 and set(remote.index) <= set(local.index) and set(remote["status"]) == {"done"}
+    assert local.loc[remote.index[0], "method"] == "msg:ensemble:exponential"
     for key in remote.index:
         a = pd.read_parquet(ci_run["dir"] / "cells" / key / "episodes.parquet").drop(columns="wall_time")
         b = pd.read_parquet(results / "ci" / "cells" / key / "episodes.parquet").drop(columns="wall_time")

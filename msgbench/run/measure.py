@@ -228,7 +228,8 @@ class _Measurer:
         return out
 
     def policy(self, cell):
-        return build_policy(cell, self.streams(cell), self.demo_set(cell.demos))
+        return build_policy(cell.method, self.streams(cell), self.demo_set(cell.demos), seed=cell.seed,
+                            exec_horizon=cell.eval.exec_horizon)
 
     def inputs(self, cell, rows: int):
         """Policy inputs of ``rows`` rows taken evenly along the first demo: EE poses, held

@@ -35,6 +35,7 @@ from msgbench.run.artefacts import (
     node_cache,
 )
 from msgbench.suite.plan import Cell, DemoJob, StreamJob, task_spec
+from msgbench.suite.schema import Method
 from msgbench.tasks.batch import as_batch
 from msgbench.tasks.env import make_envs
 from msgbench.tasks.recording import get_demos
@@ -107,17 +108,17 @@ def run_stream_job(job: StreamJob, demo_files: Files, threads: int = 1,
     return blob, info
 
 
-def build_policy(cell: Cell, streams, demos):
-    """The cell's policy over loaded streams (per skill, frame order)."""
-    m = cell.method
+def build_policy(m: Method, streams, demos, *, seed: int, exec_horizon: int):
+    """A method's policy over loaded streams (per skill, frame order); ``demos`` give the
+    particles' start poses. Takes the method and options, not a cell, so benchmarks build
+    the same policy as a run without a cell to fake."""
     if not m.is_msg:
-        return SingleStreamPolicy([s[0] for s in streams], steps=m.resolved_steps, seed=cell.seed)
+        return SingleStreamPolicy([s[0] for s in streams], steps=m.resolved_steps, seed=seed)
     cfg = m.compose_config()
     starts = None
     if cfg.particles > 1:  # particles' virtual poses are drawn from the demos' EE start poses
         starts = torch.stack([torch.as_tensor(d.ee_pose[0]) for d in demos.demos])
-    return MSGPolicy([list(s) for s in streams], cfg, exec_horizon=cell.eval.exec_horizon, seed=cell.seed,
-                     start_poses=starts)
+    return MSGPolicy([list(s) for s in streams], cfg, exec_horizon=exec_horizon, seed=seed, start_poses=starts)
 
 
 def _trace(episode, spec, cell: Cell, index: int) -> Files:
@@ -178,7 +179,7 @@ def run_cell_job(cell: Cell, demo_files: Files, stream_blobs: list[list[bytes]],
             path = local_file(blob, job.path(n_samples(job, demos) if job.epochs else None, node_cache()))
             skill.append(load_stream(path).to(EVAL_DTYPE))
         streams.append(skill)
-    policy = build_policy(cell, streams, demos)
+    policy = build_policy(cell.method, streams, demos, seed=cell.seed, exec_horizon=cell.eval.exec_horizon)
     source, env_kwargs, variation = None, {}, dict(cell.variation_options)
     if cell.method.frame_source != "sim":
         source, env_kwargs, variation = keypoint_source(cell, spec, demos)
