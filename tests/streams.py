@@ -31,9 +31,10 @@ class StreamSet:
 # steps it is 4.6 cm and 2x.
 UNET = StreamSet(StreamConfig(), TrainConfig(steps=300, batch=64))
 
-# The smallest UNet the suites use (32-64, as suites/ci.yaml), 100 steps: test_batched_eval's
-# episodes alone and in batches run on it (its convolutions are what depends on the batch).
-SMALL_UNET = StreamSet(StreamConfig(net=NetConfig(down_dims=(32, 64))), TrainConfig(steps=100, batch=64))
+# The smallest UNet the suites use (32-64) at suites/ci.yaml's 40 steps: test_batched_eval's
+# episodes alone and in batches run on it (its convolutions are what depends on the batch;
+# its checks compare an episode with itself, so they need real streams, not good ones).
+SMALL_UNET = StreamSet(StreamConfig(net=NetConfig(down_dims=(32, 64))), TrainConfig(steps=40, batch=64))
 
 # Tiny MLPs, 200 steps: streams that only need to be real trained streams (test_viz's
 # traces and viewers).
