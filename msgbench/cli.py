@@ -411,6 +411,9 @@ def report(
     episodes: int = typer.Option(None, "--episodes", min=1, help="episodes per cell (as given to run)"),
     against: str = typer.Option(None, "--against", help="another suite's results (name or file, under "
                                 "--results) to compare with, method by method"),
+    cells: bool = typer.Option(False, "--cells", help="also keep each finished cell's records (spec, metrics, "
+                               "episodes; no traces; about 10 kB a cell) in <out>/<suite>_cells/, for "
+                               "`msgbench restore`"),
 ) -> None:
     """Write reports/<suite>.md and a self-contained .html: the paper's tables and plots.
 
@@ -420,8 +423,11 @@ def report(
     suite ran (its subset included); with them, that subset of the suite file. With
     --against OTHER (for example the same table in another demo style or at another
     level), it adds each method's success minus OTHER's, and each MSG variant's gap over
-    each baseline against OTHER's, paired on the evaluation scenes the cells share.
+    each baseline against OTHER's, paired on the evaluation scenes the cells share. With
+    --cells, the records of the cells behind the tables go beside them, so a committed
+    report can be read back into a results folder (`msgbench restore`).
     """
+    from msgbench.archive import cells_folder, keep_cells
     from msgbench.checksum import ChecksumError
     from msgbench.policy.checkpoint_header import CheckpointError
     from msgbench.report.build import write_report
@@ -450,11 +456,43 @@ def report(
         s = _suite_or_exit(name, results, overrides, prefer_run=True)  # what was run, with its subset
         try:  # every cell and checkpoint read is verified against its SHA-256
             md, html = write_report(s, results / s.name, out, against=other)
+            if cells:
+                kept = keep_cells(results / s.name, [c.key for c in make_plan(s).cells], cells_folder(out, s.name))
+                typer.echo(f"{cells_folder(out, s.name)}: {kept} finished cells kept")
         except (ChecksumError, CheckpointError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
         typer.echo(f"{md}\n{html}")
         typer.echo(f"{s.name}: numbers from " + "; ".join(commit_lines(Results(make_plan(s), results / s.name))))
+
+
+@app.command()
+def restore(
+    sources: list[Path] = typer.Argument(..., help="report folders (or their <suite>_cells folders) written "
+                                         "with `msgbench report --cells`"),
+    results: Path = RESULTS_OPTION,
+) -> None:
+    """Put the finished cells kept beside reports back into the results folder.
+
+    Each kept cell is checked against its SHA256SUMS and copied to
+    <results>/<suite>/cells/<key>/, unless a finished copy is there already (a failed or
+    damaged one is replaced). The report then reads it like a cell run here, and
+    `msgbench run` counts it as done: a suite too long for one machine's lifetime is
+    finished in parts, each part's report committed with its cells. A cell run by other
+    code versions has another key: the run does it again and the report leaves it out.
+    Exits 2 naming the file if a kept cell is damaged or a source holds none.
+    """
+    from msgbench.archive import restore_cells
+    from msgbench.checksum import ChecksumError
+
+    try:
+        done = restore_cells(sources, results)
+    except (ChecksumError, FileNotFoundError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    for suite in sorted(set(done.copied) | set(done.present)):
+        typer.echo(f"{results / suite}: {done.copied.get(suite, 0)} cells restored, "
+                   f"{done.present.get(suite, 0)} already there")
 
 
 @list_app.command("methods")

@@ -280,6 +280,22 @@ def test_an_interrupted_run_resumes_and_redoes_nothing_that_finished(copy_of):
     assert not _events(plan, root, "stream_trained") and len(_events(plan, root, "stream_cached")) == 4
 
 
+def test_cells_restored_from_a_report_are_done_on_a_machine_that_never_ran_them(done_run, tmp_path, monkeypatch):
+    """A report's kept cells, restored into an empty results folder with an empty cache:
+    the run counts them as done, so it records no demos and trains no stream."""
+    from msgbench.archive import keep_cells, restore_cells
+
+    root, plan, _ = done_run
+    keep_cells(root / "results" / "drv", [c.key for c in plan.cells], tmp_path / "report" / "drv_cells")
+    assert restore_cells([tmp_path / "report"], tmp_path / "results").copied == {"drv": 2}
+    monkeypatch.setenv("MSGBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("MSGBENCH_NODE_CACHE", str(tmp_path / "node"))
+    summary = _run(make_plan(plan.suite), tmp_path)
+    assert (summary.done, summary.failed, summary.skipped) == (0, 0, 2)
+    assert not _events(plan, tmp_path, "demos_recorded") and not _events(plan, tmp_path, "stream_trained")
+    assert not (tmp_path / "cache" / "demos").exists()
+
+
 def test_the_cli_reports_an_interruption_with_a_resume_hint(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
