@@ -23,11 +23,14 @@ def test_doctor_passes_here():
     assert proc.stdout.count("PASS") == 4
 
 
-def test_doctor_fails_with_fix_when_icd_file_is_missing(tmp_path):
+def test_vulkan_check_fails_with_fix_when_icd_file_is_missing(tmp_path, monkeypatch):
+    # The Vulkan check alone: the full doctor would also rerun the ManiSkill and Ray probes,
+    # which the test above already covers through the CLI.
+    from msgbench.doctor import check_vulkan
+
     missing = tmp_path / "no_such_icd.json"
-    proc = _doctor(dict(os.environ, COLUMNS="300", VK_ICD_FILENAMES=str(missing)))
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    out = " ".join(proc.stdout.split())  # undo the table's wrapping
-    assert "FAIL" in out
-    assert "VK_ICD_FILENAMES points at a missing file" in out
-    assert "lvp_icd.json" in out
+    monkeypatch.setenv("VK_ICD_FILENAMES", str(missing))
+    result = check_vulkan()
+    assert not result.ok, result
+    assert f"VK_ICD_FILENAMES points at a missing file: {missing}" in result.fix
+    assert "lvp_icd.json" in result.fix
