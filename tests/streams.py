@@ -33,7 +33,8 @@ UNET = StreamSet(StreamConfig(), TrainConfig(steps=300, batch=64))
 
 # The smallest UNet the suites use (32-64) at suites/ci.yaml's 40 steps: test_batched_eval's
 # episodes alone and in batches run on it (its convolutions are what depends on the batch;
-# its checks compare an episode with itself, so they need real streams, not good ones).
+# its checks compare an episode with itself, so they need real streams, not good ones), and
+# test_policy_real's rollout, which checks that the policy's chunks are executed.
 SMALL_UNET = StreamSet(StreamConfig(net=NetConfig(down_dims=(32, 64))), TrainConfig(steps=40, batch=64))
 
 # Tiny MLPs, 200 steps: streams that only need to be real trained streams (test_viz's

@@ -98,11 +98,20 @@ def test_an_inline_run_does_every_job_once(done_run):
         verify_folder(root / "results" / "drv" / "cells" / key, "")
 
 
+def _remove_streams(root: Path, *names: str) -> None:
+    """Remove the cached streams whose files start with these names (e.g. "s1-cube")."""
+    paths = [p for p in (root / "cache" / "streams").rglob("*.safetensors") if p.name.startswith(names)]
+    assert len(paths) == len(names), paths
+    for p in paths:
+        p.unlink()
+
+
 def test_a_failed_attempt_is_retried_and_logged(copy_of):
-    """Every stream's first attempt raises: each is retried once (logged with its error),
-    and the run completes as if nothing had happened."""
+    """The MSG cell's two streams that the object frame does not use are trained again, and
+    each one's first attempt raises: each is retried once (logged with its error), and the
+    run completes as if nothing had happened."""
     root, plan = copy_of
-    shutil.rmtree(root / "cache" / "streams")
+    _remove_streams(root, "s0-EE", "s1-cube")
     shutil.rmtree(root / "results")
     tried: set[str] = set()
 
@@ -115,16 +124,16 @@ def test_a_failed_attempt_is_retried_and_logged(copy_of):
     summary = _run(plan, root, Stages(train=flaky))
     assert (summary.done, summary.failed) == (2, 0)
     retries = _events(plan, root, "retry")
-    assert len(retries) == 4 and {e["kind"] for e in retries} == {"streams"}
+    assert len(retries) == 2 and {e["kind"] for e in retries} == {"streams"}
     assert all(e["attempt"] == 1 and "first attempt of" in e["error"] for e in retries)
-    assert len(_events(plan, root, "stream_trained")) == 4
+    assert len(_events(plan, root, "stream_trained")) == 2
 
 
 def test_a_failed_stream_fails_the_cells_that_need_it_and_the_rest_complete(copy_of):
     """The cube stream of the carry skill fails on every attempt: the MSG cell, which needs
     it, fails as a dependency with its error; the object-frame cell (goal frame) completes."""
     root, plan = copy_of
-    shutil.rmtree(root / "cache" / "streams")
+    _remove_streams(root, "s1-cube")  # the only stream this run trains
     shutil.rmtree(root / "results")
 
     def broken(job, demo_files, threads=1):

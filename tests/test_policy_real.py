@@ -1,7 +1,8 @@
 """Streams trained on real PickCube demos: they reproduce the demos and drive the rollout loop.
 
-The streams are the object-frame streams of the session's UNET set (tests/streams.py): the
-default network, trained on three demos.
+The reproduction checks use skill 0's object-frame stream of the session's UNET set
+(tests/streams.py: the default network, trained on three demos); the rollout needs a stream
+per skill but not good ones, so it drives the SMALL_UNET set's.
 """
 
 import pytest
@@ -16,7 +17,7 @@ from msgbench.policy.train import build_stream, flow_loss
 from msgbench.tasks.env import make_env
 from msgbench.tasks.registry import get_task
 from msgbench.tasks.rollout import EVAL_SEED_START, RolloutConfig, run_episode
-from tests.streams import UNET
+from tests.streams import SMALL_UNET, UNET
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
@@ -32,12 +33,13 @@ def demos(unet):
 
 
 @pytest.fixture(scope="module")
-def object_streams(unet):
-    return unet.streams(baseline_streams(get_task("PickCube"), "object_frame"))
+def grasp_stream(unet):
+    """Skill 0 (reach and grasp) in the cube frame."""
+    return unet.streams(baseline_streams(get_task("PickCube"), "object_frame")[:1])[0]
 
 
-def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(demos, object_streams):
-    model = object_streams[0]  # skill 0 (reach and grasp) in the cube frame
+def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(demos, grasp_stream):
+    model = grasp_stream
     samples = stream_samples(demos.demos, 0, "cube", model.cfg.horizon)
     untrained = build_stream(samples, model.cfg, frame="cube", skill=0, task="PickCube")
     assert flow_loss(model, samples) < 0.5 * flow_loss(untrained, samples)
@@ -53,20 +55,21 @@ def test_stream_reproduces_its_demos_and_beats_the_untrained_loss(demos, object_
     assert float((heads.progress - samples.progress).abs().mean()) < 0.15
 
 
-def test_streams_are_cached_by_content_key(demos, object_streams, demo_cache):
+def test_streams_are_cached_by_content_key(demos, grasp_stream, demo_cache):
     spec = get_task("PickCube")
     choice = baseline_streams(spec, "object_frame")[0]
     again, cached = get_stream(demos, choice, UNET.cfg, UNET.train, root=demo_cache)
     assert cached
     obs = torch.tensor([[0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     a = again.sample(obs, torch.ones(1, dtype=torch.float64), steps=2, generator=torch.Generator().manual_seed(1))
-    b = object_streams[0].sample(obs, torch.ones(1, dtype=torch.float64), steps=2,
+    b = grasp_stream.sample(obs, torch.ones(1, dtype=torch.float64), steps=2,
                                  generator=torch.Generator().manual_seed(1))
     assert torch.equal(a[0], b[0])
 
 
-def test_single_stream_policy_drives_the_rollout(object_streams):
+def test_single_stream_policy_drives_the_rollout(trained_streams):
     spec = get_task("PickCube")
+    object_streams = trained_streams(SMALL_UNET).streams(baseline_streams(spec, "object_frame"))
     env = make_env(spec)
     try:
         ep = run_episode(spec, env, SingleStreamPolicy(object_streams), EVAL_SEED_START,
