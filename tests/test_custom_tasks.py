@@ -1,6 +1,6 @@
-"""msgbench's own articulated envs (OpenDrawer-v1, TurnTap-v1) and the StackPyramid expert."""
+"""msgbench's own articulated envs (OpenDrawer-v1, TurnTap-v1) and task specs; their
+experts, as every task's, are checked in tests/test_tasks.py."""
 
-import math
 
 import pytest
 import torch
@@ -17,7 +17,6 @@ HOLD_TOL = 1e-4  # m or rad: drift allowed over 100 steps with nothing touching 
 # A push moves the joint a little, not all the way (frictionless, the tap swings to its
 # 90 deg limit and the drawer runs 4 cm), and it stops when the push ends.
 PUSH_RANGE = {"OpenDrawer": (1e-4, 5e-3), "TurnTap": (1e-3, 0.05)}
-EXPERT_SEEDS = (0, 7, 21)
 
 
 @pytest.fixture(scope="module", params=ARTICULATED)
@@ -104,32 +103,6 @@ def test_randomisation_area_is_an_env_kwarg():
         env.close()
     expected = torch.tensor([0.25, 0.02, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
     assert torch.allclose(pose, expected, atol=1e-6)
-
-
-@pytest.mark.slow
-@pytest.mark.sim
-@pytest.mark.parametrize("name", ("OpenDrawer", "TurnTap", "StackPyramid"))
-def test_expert_solves_fixed_seeds(name):
-    spec = get_task(name)
-    env = make_env(spec)
-    try:
-        for seed in EXPERT_SEEDS:
-            env.reset(seed=seed)
-            u = env.unwrapped
-            assert not bool(u.evaluate()["success"].any()), f"{name}: success at reset, seed {seed}"
-            q0 = qpos(env) if name in ARTICULATED else None
-            m = Motion(env, max_steps=spec.max_episode_steps)
-            spec.expert(m)
-            assert m.success, f"{name} expert failed seed {seed}"
-            assert bool(u.evaluate()["success"].all())
-            assert sorted(set(m.skill_ids)) == list(range(spec.n_skills))
-            assert m.skill_ids == sorted(m.skill_ids)  # skills in order
-            if name == "OpenDrawer":  # out by at least 60% of its 20 cm travel
-                assert qpos(env) - q0 >= 0.12
-            elif name == "TurnTap":  # turned by at least 60 degrees
-                assert qpos(env) - q0 >= math.pi / 3
-    finally:
-        env.close()
 
 
 def test_specs_name_the_handle_and_the_pyramid_skills():

@@ -1,5 +1,7 @@
 """Every registered task makes, resets and steps, and its expert solves fixed seeds."""
 
+import math
+
 import pytest
 import torch
 
@@ -11,6 +13,9 @@ TASKS = list(all_tasks())
 EXPECTED = {"PushCube", "PullCube", "PickCube", "LiftPegUpright", "StackCube",
             "PegInsertionSide", "PlugCharger", "PlaceSphere"}
 EXPERT_SEEDS = (0, 17, 33)
+# The articulated tasks' experts move the joint by at least 60 % of the drawer's 20 cm travel
+# and by at least 60 degrees of the tap.
+MIN_JOINT_TRAVEL = {"OpenDrawer": 0.12, "TurnTap": math.pi / 3}
 
 
 def test_the_eight_maniskill_tasks_are_registered():
@@ -57,8 +62,14 @@ def test_expert_solves_fixed_seeds_and_labels_every_skill(task_env):
     spec, env = task_env
     for seed in EXPERT_SEEDS:
         env.reset(seed=seed)
-        assert not bool(env.unwrapped.evaluate()["success"].any()), "success already at reset"
+        u = env.unwrapped
+        assert not bool(u.evaluate()["success"].any()), "success already at reset"
+        q0 = float(u.joint_qpos[0]) if spec.name in MIN_JOINT_TRAVEL else None
         m = Motion(env, max_steps=spec.max_episode_steps)
         spec.expert(m)
         assert m.success, f"{spec.name} expert failed seed {seed}"
+        assert bool(u.evaluate()["success"].all())
         assert sorted(set(m.skill_ids)) == list(range(spec.n_skills))
+        assert m.skill_ids == sorted(m.skill_ids)  # skills in order
+        if q0 is not None:
+            assert float(u.joint_qpos[0]) - q0 >= MIN_JOINT_TRAVEL[spec.name], seed
