@@ -24,25 +24,38 @@ def demo_cache(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def pick_demos(demo_cache):
-    """Three real PickCube expert demos (seeds 0, 1, 2), recorded in ManiSkill."""
-    from msgbench.tasks.recording import get_demos
-    from msgbench.tasks.registry import get_task
+def made_once(tmp_path_factory):
+    """The folder where this test run's demos and test streams are made once for all its
+    xdist workers (tests/made_once.py)."""
+    from tests.made_once import MadeOnce
 
-    return get_demos(get_task("PickCube"), 3, 0, root=demo_cache)
+    base = tmp_path_factory.getbasetemp()  # an xdist worker's is inside the run's
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "made_once"
+    root.mkdir(exist_ok=True)
+    return MadeOnce(root)
 
 
 @pytest.fixture(scope="session")
-def trained_streams(demo_cache):
+def pick_demos(demo_cache, made_once):
+    """Three real PickCube expert demos (seeds 0, 1, 2), recorded in ManiSkill, in the
+    session's cache."""
+    from msgbench.tasks.registry import get_task
+
+    return made_once.demos(get_task("PickCube"), 3, 0, into=demo_cache)
+
+
+@pytest.fixture(scope="session")
+def trained_streams(demo_cache, made_once):
     """``trained_streams(stream_set)``: the streams of a set of tests/streams.py, each trained
-    once per session into the session's cache, by the first test that asks for it."""
+    once per test run, by the first test of any worker that asks for it, and copied into the
+    session's cache."""
     from tests.streams import TrainedStreams
 
     sets = {}
 
     def get(stream_set):
         if stream_set not in sets:
-            sets[stream_set] = TrainedStreams(stream_set, demo_cache)
+            sets[stream_set] = TrainedStreams(stream_set, demo_cache, made_once)
         return sets[stream_set]
 
     return get

@@ -1,6 +1,6 @@
 """The small stream sets the tests train, through the ``trained_streams`` fixture of
-tests/conftest.py: a stream of a set is trained once per test session, into the session's
-cache, when a test first needs it.
+tests/conftest.py: a stream of a set is trained once per test run (for all its workers,
+tests/made_once.py) when a test first needs it, and copied into the session's cache.
 
 A set is one stream config and training config, on a task's first ``n_demos`` expert demos
 (seeds 0, 1, ...: for PickCube and 3, the session's ``pick_demos``). Modules whose streams
@@ -47,26 +47,21 @@ MLP_MIXTURE = dataclasses.replace(MLP, cfg=dataclasses.replace(MLP.cfg, prior=Pr
 
 
 class TrainedStreams:
-    """The streams of one set: each trained at its first request in the session, then
-    loaded from the session's cache for every request (a module may move its copies to
-    another dtype)."""
+    """The streams of one set: each trained at its first request in the test run, then
+    loaded from the session's cache ``root`` for every request (a module may move its
+    copies to another dtype)."""
 
-    def __init__(self, stream_set: StreamSet, root):
-        from msgbench.tasks.recording import get_demos
+    def __init__(self, stream_set: StreamSet, root, made_once):
         from msgbench.tasks.registry import get_task
 
-        self.stream_set, self.root = stream_set, root
+        self.stream_set, self.root, self.made_once = stream_set, root, made_once
         self.spec = get_task(stream_set.task)
-        self.demos = get_demos(self.spec, stream_set.n_demos, 0, root=root)
+        self.demos = made_once.demos(self.spec, stream_set.n_demos, 0, into=root)
 
     def path(self, choice):
-        """The checkpoint of a StreamChoice, trained now if it is not yet."""
-        from msgbench.policy.store import get_stream, stream_path
-
-        path = stream_path(self.demos, choice, self.stream_set.cfg, self.stream_set.train, root=self.root)
-        if not path.exists():
-            get_stream(self.demos, choice, self.stream_set.cfg, self.stream_set.train, root=self.root)
-        return path
+        """The checkpoint of a StreamChoice in the session's cache, trained now if no
+        worker has yet."""
+        return self.made_once.stream(self.demos, choice, self.stream_set.cfg, self.stream_set.train, into=self.root)
 
     def streams(self, choices) -> list:
         """The streams of these StreamChoices (e.g. a baseline's, one per skill)."""

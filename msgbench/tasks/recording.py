@@ -116,6 +116,13 @@ def write_demo_set(spec: TaskSpec, n: int, seed: int, dest: Path, **kwargs) -> d
         return write_manifest(tmp, record_demos(spec, n, seed, tmp, **kwargs))
 
 
+def demo_dir(spec: TaskSpec, n: int, seed: int = 0, root: Path | None = None) -> Path:
+    """Where the demo set of (task, expert version, seeds, env kwargs) is cached."""
+    key = demo_key(spec.name, spec.env_id, spec.expert_version, seed, n,
+                   dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
+    return (root or cache_root()) / "demos" / spec.name / key
+
+
 def get_demos(spec: TaskSpec, n: int, seed: int = 0, *, root: Path | None = None, skills: str = "expert",
               progress: Callable[[int, int], None] | None = None) -> DemoSet:
     """The cached demo set for (task, expert version, seeds, env kwargs), recorded if absent.
@@ -123,9 +130,7 @@ def get_demos(spec: TaskSpec, n: int, seed: int = 0, *, root: Path | None = None
     ``skills`` picks the skill labels: the expert's own, or gripper-event splitting.
     A corrupt entry raises DemoFileError rather than being reused or silently replaced.
     """
-    key = demo_key(spec.name, spec.env_id, spec.expert_version, seed, n,
-                   dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
-    dest = (root or cache_root()) / "demos" / spec.name / key
+    dest = demo_dir(spec, n, seed, root)
     if not dest.exists():
         write_demo_set(spec, n, seed, dest, progress=progress)
     return relabel_skills(load_demo_set(dest), skills, spec.n_skills)
