@@ -4,6 +4,17 @@ import pytest
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
+# The slowest modules, slowest first (measured with --durations on the 2-core machine). They
+# are collected first, so that xdist's workers, which take the next module as they free up,
+# start the long ones early and end at about the same time.
+SLOWEST_FIRST = ("test_suite_run", "test_driver", "test_policy_real", "test_batched_eval", "test_tasks",
+                 "test_perception_sim", "test_viz", "test_compose_mixture", "test_floor")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: the rest keep their order
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():

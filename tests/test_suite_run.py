@@ -47,8 +47,9 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 @pytest.fixture(scope="module")
-def ci_run(tmp_path_factory, demo_cache):
-    """suites/ci.yaml, killed with SIGKILL once its first cell is written, then rerun to the end."""
+def ci_run(tmp_path_factory, demo_cache, pick_demos):
+    """suites/ci.yaml, killed with SIGKILL once its first cell is written, then rerun to the end.
+    Its demos are the session's (``pick_demos``, already in the cache it runs on)."""
     results = tmp_path_factory.mktemp("results")
     suite_dir = results / "ci"
     first = subprocess.Popen([*MSGBENCH, "run", "suites/ci.yaml", "--results", str(results), "--no-progress"],
@@ -148,8 +149,8 @@ def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp
     assert rates["env_steps_per_s"]["PickCube"] > 0 and 0 < rates["steps_per_episode"]["PickCube"] <= 24
     assert rates["episode_other_s"]["PickCube"] > 0  # the cell's job beside its env steps and calls
     assert rates["train_step_s"]["net32x64 h16 batch64"] > 0
-    if any(e["event"] == "demos_recorded" for e in ci_run["after"]):
-        assert rates["demo_s"]["PickCube"] > 0  # (the session's demo cache may hold them already)
+    # the demos were in the cache, so neither run recorded them (tests/test_floor.py measures demo_s)
+    assert not any(e["event"] == "demos_recorded" for e in ci_run["before"] + ci_run["after"])
     n = STEPS  # the ci suite's methods integrate the default Euler steps
     assert set(rates["policy"]) == {f"single ode{n} net32x64", f"ensemble K1 ode{n} net32x64",
                                     f"flow K1 ode{n} net32x64", f"ensemble K4 ode{n} net32x64"}
