@@ -242,6 +242,19 @@ def _ray_node(args: list[str], env: dict) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 
+def _wait_for_cpus(port: int, n: int, env: dict, deadline: float) -> None:
+    """Until the cluster's resources count ``n`` CPUs (``ray status``): a started node shows
+    there some seconds later, and a run that starts before plans without it."""
+    ray_bin = Path(sys.executable).parent / "ray"
+    while True:
+        out = subprocess.run([str(ray_bin), "status", f"--address=127.0.0.1:{port}"], env=env,
+                             capture_output=True, text=True, timeout=60).stdout
+        if f"/{n}.0 CPU" in out:
+            return
+        assert time.time() < deadline, f"the cluster never counted {n} CPUs:\n{out}"
+        time.sleep(1)
+
+
 def _stop_node(node: subprocess.Popen) -> None:
     """SIGTERM to ``ray start`` alone, as ``ray stop`` does: it ends its node's processes in
     about a second (the whole session signalled at once takes about 30 s), then kill
@@ -255,14 +268,13 @@ def _stop_node(node: subprocess.Popen) -> None:
 
 def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci_run, tmp_path):
     """A head and a second node (`ray start --head`, `ray start --address`), each with a
-    node-local cache of its own, and the ci suite's MSG ensemble cell (all four of its
-    streams; the other cells would add time, not checks) run on them with --address from a
-    cache holding only its demos: each stream is trained once, the artefacts reach the
-    second node's cache verified, and the cell's episodes equal the local run's."""
+    node-local cache of its own, and the ci suite run on them with --address from a cache
+    holding only its demos: each stream is trained once, the artefacts reach the second
+    node's cache verified, and every cell's episodes equal the local run's. (With the MSG
+    ensemble cell alone, its four streams all ran on the head, one after another, on an
+    idle machine: the whole suite gives Ray jobs enough to spread.)"""
     import shutil
 
-    suite = tmp_path / "ci.yaml"  # named ci: its cell is the local run's, by key
-    suite.write_text(f"extends: {REPO / 'suites' / 'ci.yaml'}\nmethods: [msg:ensemble:exponential]\n")
     port = _free_port()
     cache = tmp_path / "cache"
     shutil.copytree(ci_run["cache"] / "demos", cache / "demos")
@@ -278,8 +290,9 @@ def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci
             if second.poll() is None or time.time() > deadline:
                 break
         assert second.poll() is None, second.stdout.read().decode()
+        _wait_for_cpus(port, 2, env(nodes[0]), deadline=time.time() + 90)
         results = tmp_path / "results"
-        proc = _run(["run", str(suite), "--results", str(results), "--no-progress",
+        proc = _run(["run", "suites/ci.yaml", "--results", str(results), "--no-progress",
                      "--address", f"127.0.0.1:{port}"], cache, timeout=600)
     finally:
         for node in (second, head):
@@ -300,8 +313,7 @@ def test_a_two_node_cluster_trains_each_stream_once_and_matches_the_local_run(ci
     # the same episodes as the local run's cell of that method
     local = pd.read_parquet(ci_run["dir"] / "table.parquet").set_index("key")
     remote = pd.read_parquet(results / "ci" / "table.parquet").set_index("key")
-    assert len(remote) == 1 and set(remote.index) <= set(local.index) and set(remote["status"]) == {"done"}
-    assert local.loc[remote.index[0], "method"] == "msg:ensemble:exponential"
+    assert set(remote.index) == set(local.index) and set(remote["status"]) == {"done"}
     for key in remote.index:
         a = pd.read_parquet(ci_run["dir"] / "cells" / key / "episodes.parquet").drop(columns="wall_time")
         b = pd.read_parquet(results / "ci" / "cells" / key / "episodes.parquet").drop(columns="wall_time")
