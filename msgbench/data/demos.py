@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from msgbench import versions
-from msgbench.cache import content_key
+from msgbench.cache import cache_root, content_key
 from msgbench.checksum import SUMS_NAME, ChecksumError, read_folder, sha256_file, sums_text, verify_folder
 from msgbench.data.skills import segment_by_gripper
 
@@ -91,6 +91,11 @@ def demo_key(task: str, env_id: str, expert_version: int, seed: int, n: int,
     if style != "planner":
         payload["style"] = style
     return content_key(payload)
+
+
+def demo_set_dir(task: str, key: str, root: Path | None = None) -> Path:
+    """The folder of the demo set ``key`` of ``task`` in the cache at ``root``."""
+    return (root or cache_root()) / "demos" / task / key
 
 
 def write_msgbench_groups(h5_path: Path, episodes: list[dict[str, Any]]) -> None:

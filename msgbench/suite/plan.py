@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from msgbench import versions
-from msgbench.cache import cache_root, content_key
-from msgbench.data.demos import HELD_OUT_SEED, demo_key
+from msgbench.cache import content_key
+from msgbench.data.demos import HELD_OUT_SEED, demo_set_dir
 from msgbench.policy.baselines import StreamChoice, baseline_streams, msg_streams
 from msgbench.policy.network import NetConfig
 from msgbench.policy.priors import PriorConfig
@@ -68,12 +68,10 @@ class DemoJob:
 
     @cached_property
     def key(self) -> str:
-        spec = self.spec
-        return demo_key(spec.name, spec.env_id, spec.expert_version, self.seed, self.n,
-                        dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
+        return self.spec.demo_key(self.n, self.seed)
 
     def path(self, root: Path | None = None) -> Path:
-        return (root or cache_root()) / "demos" / self.task.name / self.key
+        return demo_set_dir(self.task.name, self.key, root)
 
 
 @dataclasses.dataclass(frozen=True)

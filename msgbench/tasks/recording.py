@@ -12,11 +12,10 @@ from typing import Any
 import numpy as np
 
 from msgbench.atomic import atomic_folder
-from msgbench.cache import cache_root
 from msgbench.data.demos import (
     H5_NAME,
     DemoSet,
-    demo_key,
+    demo_set_dir,
     load_demo_set,
     relabel_skills,
     write_manifest,
@@ -118,9 +117,7 @@ def write_demo_set(spec: TaskSpec, n: int, seed: int, dest: Path, **kwargs) -> d
 
 def demo_dir(spec: TaskSpec, n: int, seed: int = 0, root: Path | None = None) -> Path:
     """Where the demo set of (task, expert version, seeds, env kwargs) is cached."""
-    key = demo_key(spec.name, spec.env_id, spec.expert_version, seed, n,
-                   dict(spec.env_kwargs), dict(spec.variation), spec.demo_style)
-    return (root or cache_root()) / "demos" / spec.name / key
+    return demo_set_dir(spec.name, spec.demo_key(n, seed), root)
 
 
 def get_demos(spec: TaskSpec, n: int, seed: int = 0, *, root: Path | None = None, skills: str = "expert",

@@ -10,6 +10,7 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
+from msgbench.data.demos import demo_key
 from msgbench.frames import EE_FRAME
 
 if TYPE_CHECKING:
@@ -116,6 +117,11 @@ class TaskSpec:
         """This task with its demos recorded in ``style``, or in the planner's where the
         expert moves the same in both (then the demo key is the planner's too)."""
         return dataclasses.replace(self, demo_style=style if style in self.demo_styles else "planner")
+
+    def demo_key(self, n: int, seed: int) -> str:
+        """The content key of this task's ``n`` demos recorded from reset seed ``seed`` on."""
+        return demo_key(self.name, self.env_id, self.expert_version, seed, n,
+                        dict(self.env_kwargs), dict(self.variation), self.demo_style)
 
     @property
     def n_skills(self) -> int:
