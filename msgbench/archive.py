@@ -6,13 +6,16 @@ results folder.
 A committed report then carries the evidence behind its tables, and ``msgbench restore``
 puts those cells back into ``results/<suite>/cells/`` on any machine: the report reads them
 as it reads cells run there, and ``msgbench run`` counts them as done, so a suite that runs
-for longer than one machine lasts is finished in parts.
+for longer than one machine lasts is finished in parts. A cell's key is its configuration,
+not its suite's name, so ``--into`` also gives another suite the cells it shares with the
+one that ran them (the same streams, options and scenes): they are not run twice.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Collection
 from pathlib import Path
 
 from msgbench.atomic import atomic_folder
@@ -58,6 +61,7 @@ class Restored:
 
     copied: dict[str, int] = dataclasses.field(default_factory=dict)
     present: dict[str, int] = dataclasses.field(default_factory=dict)
+    not_planned: int = 0  # with ``into``: kept cells the suite does not plan, left out
 
 
 def kept_cell_folders(source: Path) -> list[Path]:
@@ -68,10 +72,15 @@ def kept_cell_folders(source: Path) -> list[Path]:
     return sorted(p.parent for p in source.rglob("spec.json") if (p.parent / "metrics.json").is_file())
 
 
-def restore_cells(sources: list[Path], results_root: Path) -> Restored:
+def restore_cells(sources: list[Path], results_root: Path,
+                  into: tuple[str, Collection[str]] | None = None) -> Restored:
     """Put the kept cells of ``sources`` into ``results_root/<suite>/cells/<key>/``. A cell
     whose folder there is finished already is left alone; a failed, damaged or absent one
     is replaced.
+
+    ``into``: (suite name, its planned keys). Only the kept cells with one of those keys
+    are put back, and into that suite's folder, whichever suite ran them; their bytes stay
+    as they were, so each still names the suite and command that ran it.
 
     Raises:
         ChecksumError: a kept cell's files differ from its SHA256SUMS (nothing of that cell
@@ -89,7 +98,11 @@ def restore_cells(sources: list[Path], results_root: Path) -> Restored:
             spec = json.loads(files["spec.json"])
             if spec.get("key") != folder.name:
                 raise ChecksumError(f"{folder / 'spec.json'}: its key {spec.get('key')!r} is not its folder's name")
-            suite, suite_dir = spec["suite"], Path(results_root) / spec["suite"]
+            if into is not None and folder.name not in into[1]:
+                out.not_planned += 1
+                continue
+            suite = into[0] if into is not None else spec["suite"]
+            suite_dir = Path(results_root) / suite
             if cell_status(suite_dir, folder.name) == DONE:
                 out.present[suite] = out.present.get(suite, 0) + 1
                 continue

@@ -471,6 +471,8 @@ def restore(
     sources: list[Path] = typer.Argument(..., help="report folders (or their <suite>_cells folders) written "
                                          "with `msgbench report --cells`"),
     results: Path = RESULTS_OPTION,
+    into: str = typer.Option(None, "--into", help="a suite (name or file): put back only the cells it plans, "
+                             "into its results, whichever suite ran them"),
 ) -> None:
     """Put the finished cells kept beside reports back into the results folder.
 
@@ -480,19 +482,29 @@ def restore(
     `msgbench run` counts it as done: a suite too long for one machine's lifetime is
     finished in parts, each part's report committed with its cells. A cell run by other
     code versions has another key: the run does it again and the report leaves it out.
+    With --into SUITE, a cell that SUITE shares with the suite that ran it (a key is the
+    cell's configuration: its streams, options and scenes, not its suite's name) goes into
+    SUITE's results too, so it is not run twice; the cell still names the command that ran it.
     Exits 2 naming the file if a kept cell is damaged or a source holds none.
     """
     from msgbench.archive import restore_cells
     from msgbench.checksum import ChecksumError
+    from msgbench.suite.plan import make_plan
 
+    target = None
+    if into:
+        s = _suite_or_exit(into, results)
+        target = (s.name, {c.key for c in make_plan(s).cells})
     try:
-        done = restore_cells(sources, results)
+        done = restore_cells(sources, results, into=target)
     except (ChecksumError, FileNotFoundError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     for suite in sorted(set(done.copied) | set(done.present)):
         typer.echo(f"{results / suite}: {done.copied.get(suite, 0)} cells restored, "
                    f"{done.present.get(suite, 0)} already there")
+    if target is not None:
+        typer.echo(f"{done.not_planned} kept cells left out: {target[0]} does not plan them")
 
 
 @list_app.command("methods")

@@ -111,3 +111,25 @@ def test_report_cells_and_restore_on_the_command_line(run, msgbench_cli):
     (tmp / "report" / "kept_cells" / plan.cells[0].key / "SHA256SUMS").unlink()
     bad = msgbench_cli("restore", str(tmp / "report"), "--results", str(tmp / "fresh2"))
     assert bad.exit_code == 2 and "SHA256SUMS: missing" in bad.stderr
+
+
+def test_restore_into_a_sibling_suite_takes_only_the_cells_it_plans(run, msgbench_cli):
+    plan, suite_dir, tmp = run
+    keep_cells(suite_dir, [c.key for c in plan.cells], tmp / "report" / "kept_cells")
+    sibling = tmp / "sibling.yaml"  # another name, seeds 1 and 2: it shares the seed-1 cells
+    sibling.write_text(textwrap.dedent(SUITE).replace("name: kept", "name: sibling").replace("[0, 1]", "[1, 2]"))
+    planned = {c.key for c in make_plan(load_suite(sibling)).cells}
+    kept = {p.name for p in (tmp / "report" / "kept_cells").iterdir()}
+    shared = kept & planned
+    assert shared and kept - planned  # the fixture has both kinds
+    out = msgbench_cli("restore", str(tmp / "report"), "--results", str(tmp / "fresh"), "--into", str(sibling))
+    assert out.exit_code == 0, out.output
+    assert f"{tmp / 'fresh' / 'sibling'}: {len(shared)} cells restored, 0 already there" in out.stdout
+    assert f"{len(kept - planned)} kept cells left out: sibling does not plan them" in out.stdout
+    assert not (tmp / "fresh" / "kept").exists()
+    back = tmp / "fresh" / "sibling"
+    for key in shared:  # the run's own bytes: the cell still names the suite that ran it
+        ran = (cell_dir(suite_dir, key) / "metrics.json").read_bytes()
+        assert (cell_dir(back, key) / "metrics.json").read_bytes() == ran
+    table = Results(make_plan(load_suite(sibling)), back).table
+    assert set(table[table["status"] == DONE]["key"]) == shared
