@@ -423,7 +423,8 @@ def report(
     suite ran (its subset included); with them, that subset of the suite file. With
     --against OTHER (for example the same table in another demo style or at another
     level), it adds each method's success minus OTHER's, and each MSG variant's gap over
-    each baseline against OTHER's, paired on the evaluation scenes the cells share. With
+    each baseline against OTHER's, paired on the evaluation scenes the cells share; the
+    subset options choose OTHER's cells too. With
     --cells, the records of the cells behind the tables go beside them, so a committed
     report can be read back into a results folder (`msgbench restore`).
     """
@@ -442,8 +443,8 @@ def report(
         typer.echo("error: --against needs a suite to compare with it", err=True)
         raise typer.Exit(2)
     other = None
-    if against:
-        o = _suite_or_exit(against, results, {}, prefer_run=True)
+    if against:  # the same subset on both sides: OTHER's last run may have been another part of it
+        o = _suite_or_exit(against, results, overrides, prefer_run=True)
         if not (results / o.name).is_dir():
             typer.echo(f"error: --against {against}: no results under {results / o.name}; run it first", err=True)
             raise typer.Exit(2)

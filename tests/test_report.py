@@ -299,6 +299,38 @@ def test_a_suite_against_another_pairs_methods_and_gaps_on_shared_scenes(tmp_pat
     assert partial.loc[of, "OpenDrawer"] == partial.loc[of, "all tasks"] == "–"
 
 
+def test_report_against_takes_the_same_subset_of_the_other_suite(tmp_path):
+    """`report A --tasks/--seeds ... --against B` compares those cells of B, not the part of B
+    that B's last run chose: here B's last run was OpenDrawer at seed 1 alone, and PickCube's
+    change (-0.30, as in the test above) must still be in the table."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from msgbench.cli import app
+
+    of, msg = "object frame", "MSG ensemble"
+    planner = {(of, "PickCube"): range(12), (msg, "PickCube"): range(14),
+               (of, "OpenDrawer"): range(20), (msg, "OpenDrawer"): range(20)}
+    a = _chosen_results(tmp_path, "wp", "waypoints", {**planner, (of, "PickCube"): range(6)})
+    b = _chosen_results(tmp_path, "pl", "planner", planner)
+    for s, d in (a, b):  # what each suite's last run wrote
+        last = s.model_copy(update={"seeds": [1], "tasks": [t for t in s.tasks if t.name == "OpenDrawer"]})
+        (d / "suite.json").write_text(json.dumps(last.model_dump(mode="json")))
+    out = tmp_path / "reports"
+    res = CliRunner().invoke(app, ["report", str(tmp_path / "wp.yaml"), "--tasks", "PickCube,OpenDrawer",
+                                   "--seeds", "0,1", "--against", "pl", "--results", str(tmp_path / "results"),
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    md = (out / "wp.md").read_text()
+    section = md.split("## Against pl (10 demos)")[1].split("\n## ")[0]
+    assert "`pl`'s cells: unknown commit (8 cells" in section
+    header, _, *rows = [line for line in section.splitlines() if line.startswith("|")]
+    assert header.split(" | ")[1:3] == ["PickCube", "OpenDrawer"]
+    row = next(r for r in rows if r.startswith(f"| {of} |")).split(" | ")
+    assert row[1].startswith("-0.30 [") and row[2].startswith("+0.00 [")
+
+
 TAB2 = """\
 name: tab2
 tasks: [PickCube]

@@ -224,7 +224,7 @@ def _against_sections(s: Suite, r: Results, other: tuple[Suite, Results] | None)
         if deltas is None:
             continue
         body = [f"Success here (`{s.name}`: {_style(s)}) minus in `{o.name}` ({_style(o)}), for the methods "
-                f"and tasks the two share; cells from {'; '.join(commit_lines(ro))} there. A bootstrap 95% "
+                f"and tasks the two share (`{o.name}`'s cells: {'; '.join(commit_lines(ro))}). A bootstrap 95% "
                 "interval, paired on the evaluation scenes where the two cells share them (the same training "
                 "seed and scenes), unpaired otherwise.", "", markdown_table(deltas, "method")]
         if gaps is not None:
