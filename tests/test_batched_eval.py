@@ -22,7 +22,8 @@ from tests.streams import SMALL_UNET
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 SEEDS = [VAL_SEED_START + i for i in range(4)]
-ROLLOUT = RolloutConfig(stop_on_success=True, max_steps=48, record_chunks=True)
+# 32 steps: 4 policy calls an episode, each on the state the previous chunks left
+ROLLOUT = RolloutConfig(stop_on_success=True, max_steps=32, record_chunks=True)
 ACTION_TOL = 1e-5
 
 
@@ -55,7 +56,7 @@ def _policies(skills, pick_demos):
     return {
         "object_frame": SingleStreamPolicy(object_frame, seed=3),
         "msg_ensemble": MSGPolicy(skills, ComposeConfig("ensemble", weighting="exponential"), seed=3),
-        "msg_mcmc": MSGPolicy(skills, ComposeConfig("mcmc", weighting="logvar_2d", mcmc_steps=2), seed=3),
+        "msg_mcmc": MSGPolicy(skills, ComposeConfig("mcmc", weighting="logvar_2d"), seed=3),
         "particle_2d": MSGPolicy(skills, ComposeConfig("flow", weighting="particle_2d", particles=4),
                                  start_poses=starts, seed=3),
         "replay": DemoReplayPolicy(pick_demos.demos[0]),

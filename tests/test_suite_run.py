@@ -29,6 +29,11 @@ def _env(cache: Path) -> dict:
     return {**os.environ, "MSGBENCH_CACHE": str(cache), "RAY_USAGE_STATS_ENABLED": "0"}
 
 
+def _cache_env(cache: Path) -> dict:
+    """The environment of an in-process command (``msgbench_cli``) on this cache."""
+    return {"MSGBENCH_CACHE": str(cache)}
+
+
 def _run(args, cache, timeout=600, check=True):
     proc = subprocess.run([*MSGBENCH, *args], cwd=REPO, env=_env(cache), capture_output=True, text=True,
                           timeout=timeout)
@@ -144,7 +149,7 @@ def test_each_stream_trained_once_and_shared(ci_run):
     assert all(Path(p).is_file() and str(ci_run["cache"]) in p for p in paths)
 
 
-def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp_path):
+def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp_path, msgbench_cli):
     rates = json.loads((ci_run["cache"] / "rates.json").read_text())
     assert rates["env_steps_per_s"]["PickCube"] > 0 and 0 < rates["steps_per_episode"]["PickCube"] <= 24
     assert rates["episode_other_s"]["PickCube"] > 0  # the cell's job beside its env steps and calls
@@ -156,7 +161,9 @@ def test_the_run_refreshes_the_measured_rates_and_validate_estimates(ci_run, tmp
                                     f"flow K1 ode{n} net32x64", f"ensemble K4 ode{n} net32x64"}
     assert all(set(t) == {"2"} for t in rates["policy"].values())  # a cell's 2 episodes ran as one batch
     # a fresh results folder: every cell to run, each rate measured, nothing named missing
-    proc = _run(["validate", "suites/ci.yaml", "--results", str(tmp_path), "--json", "--workers", "1"], ci_run["cache"])
+    proc = msgbench_cli("validate", "suites/ci.yaml", "--results", tmp_path, "--json", "--workers", 1,
+                        env=_cache_env(ci_run["cache"]))
+    assert proc.exit_code == 0, proc.output
     out = json.loads(proc.stdout)
     assert out["not_measured"] == [] and out["estimate_s"] > 0
 
@@ -206,13 +213,15 @@ def test_a_version_bump_redoes_exactly_the_dependent_work(ci_run, monkeypatch, b
     assert {k: left[k] for k in redo} == redo and left["episodes"] == 8
 
 
-def test_status_reads_the_files(ci_run):
-    proc = _run(["status", "suites/ci.yaml", "--results", str(ci_run["results"])], ci_run["cache"])
-    assert "4 done, 0 failed, 0 to run" in proc.stdout
+def test_status_reads_the_files(ci_run, msgbench_cli):
+    proc = msgbench_cli("status", "suites/ci.yaml", "--results", ci_run["results"], env=_cache_env(ci_run["cache"]))
+    assert proc.exit_code == 0 and "4 done, 0 failed, 0 to run" in proc.stdout
 
 
-def test_report_structure(ci_run, tmp_path):
-    proc = _run(["report", "ci", "--results", str(ci_run["results"]), "--out", str(tmp_path)], ci_run["cache"])
+def test_report_structure(ci_run, tmp_path, msgbench_cli):
+    proc = msgbench_cli("report", "ci", "--results", ci_run["results"], "--out", tmp_path,
+                        env=_cache_env(ci_run["cache"]))
+    assert proc.exit_code == 0, proc.output
     md, html = (tmp_path / "ci.md").read_text(), (tmp_path / "ci.html").read_text()
     assert str(tmp_path / "ci.md") in proc.stdout
     for section in ("## Run", "## Methods x tasks (3 demos)", "## Composer x weighting",
