@@ -25,13 +25,14 @@ REPO = Path(__file__).resolve().parents[1]
 MSGBENCH = [sys.executable, "-m", "msgbench.cli"]
 
 
-def _env(cache: Path) -> dict:
-    return {**os.environ, "MSGBENCH_CACHE": str(cache), "RAY_USAGE_STATS_ENABLED": "0"}
-
-
 def _cache_env(cache: Path) -> dict:
     """The environment of an in-process command (``msgbench_cli``) on this cache."""
     return {"MSGBENCH_CACHE": str(cache)}
+
+
+def _env(cache: Path) -> dict:
+    """The environment of a msgbench or Ray subprocess on this cache."""
+    return {**os.environ, **_cache_env(cache), "RAY_USAGE_STATS_ENABLED": "0"}
 
 
 def _run(args, cache, timeout=600, check=True):
