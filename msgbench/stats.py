@@ -23,10 +23,17 @@ def newcombe_interval(s1: int, n1: int, s2: int, n2: int, z: float = 1.959964) -
     intervals (Newcombe's hybrid score method): honest where a bootstrap has no spread to
     resample, as when every episode of both sides agrees."""
     p1, p2 = s1 / n1, s2 / n2
-    l1, u1 = wilson_interval(s1, n1, z)
-    l2, u2 = wilson_interval(s2, n2, z)
-    d = p1 - p2
-    return d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
+    _, lo, hi = mover_difference((p1, *wilson_interval(s1, n1, z)), (p2, *wilson_interval(s2, n2, z)))
+    return lo, hi
+
+
+def mover_difference(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """a minus b, each given as (estimate, lo, hi), with the interval recovered from the two
+    intervals (MOVER; Newcombe's method is its Wilson case). It treats a and b as
+    independent, so it is wide where they are correlated: the fallback where a paired
+    bootstrap has nothing to resample."""
+    d = a[0] - b[0]
+    return d, d - math.hypot(a[0] - a[1], b[2] - b[0]), d + math.hypot(a[2] - a[0], b[0] - b[1])
 
 
 def bootstrap_mean_ci(groups, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:

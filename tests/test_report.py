@@ -11,7 +11,13 @@ import pytest
 from msgbench.report.build import write_report
 from msgbench.report.tables import Results, ablation_table, baseline_delta_table, main_table, scaling_data
 from msgbench.run.results import write_cell, write_failure
-from msgbench.stats import bootstrap_delta_ci, bootstrap_mean_ci, newcombe_interval, wilson_interval
+from msgbench.stats import (
+    bootstrap_delta_ci,
+    bootstrap_mean_ci,
+    mover_difference,
+    newcombe_interval,
+    wilson_interval,
+)
 from msgbench.suite import load_suite
 from msgbench.suite.plan import make_plan
 
@@ -136,6 +142,15 @@ def test_newcombe_interval_known_answers():
     assert (lo, hi) == pytest.approx((0.0524, 0.3339), abs=1e-4)
     lo, hi = newcombe_interval(90, 90, 90, 90)  # both perfect: a small but honest interval
     assert lo < 0 < hi and hi == pytest.approx(1 - wilson_interval(90, 90)[0])
+
+
+def test_mover_difference_known_answer():
+    # each side's half-widths combine in quadrature: 0.3 - (0.1 (+) 0.1) and 0.3 + (0.1 (+) 0.1)
+    d, lo, hi = mover_difference((0.5, 0.4, 0.6), (0.2, 0.1, 0.3))
+    assert (d, lo, hi) == pytest.approx((0.3, 0.3 - 0.1 * np.sqrt(2), 0.3 + 0.1 * np.sqrt(2)))
+    # asymmetric intervals: the lower end takes a's lower and b's upper half-width
+    d, lo, hi = mover_difference((0.9, 0.6, 1.0), (0.1, 0.0, 0.4))
+    assert (lo, hi) == pytest.approx((0.8 - np.hypot(0.3, 0.3), 0.8 + np.hypot(0.1, 0.1)))
 
 
 def test_scaling_points(results):
@@ -271,7 +286,13 @@ def test_a_suite_against_another_pairs_methods_and_gaps_on_shared_scenes(tmp_pat
     assert d[0] == pytest.approx(0.25) and 0.0 < d[1] < 0.25 < d[2] < 0.5
     gaps = gap_change_table(ra, rb, 10)
     assert list(gaps.index) == [f"{msg} vs {of}"] and gaps.loc[f"{msg} vs {of}", "PickCube"].startswith("+0.25 [")
-    assert gaps.loc[f"{msg} vs {of}", "OpenDrawer"] == "+0.00 [+0.00, +0.00]"
+    # OpenDrawer: every episode succeeds in all four cells, so no scene varies; the interval
+    # combines the two suites' gap intervals (Newcombe's for 40 of 40 against 40 of 40)
+    # instead of collapsing to a point
+    newcombe = newcombe_interval(40, 40, 40, 40)[1]
+    d = gap_change(ra, rb, msg, of, ["OpenDrawer"], 10)
+    assert d[0] == 0.0 and d[2] == pytest.approx(-d[1]) == pytest.approx(np.hypot(newcombe, newcombe))
+    assert gaps.loc[f"{msg} vs {of}", "OpenDrawer"] == f"+0.00 [{d[1]:+.2f}, {d[2]:+.2f}]"
     md = write_report(a[0], a[1], tmp_path / "reports", against=(b[0], b[1]))[0].read_text()
     assert "## Against pl (10 demos)" in md and "waypoints style; OpenDrawer: the planner's demos" in md
     # cells that do not share their scenes are not paired: a suite of other evaluation seeds

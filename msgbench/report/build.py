@@ -230,7 +230,8 @@ def _against_sections(s: Suite, r: Results, other: tuple[Suite, Results] | None)
         if gaps is not None:
             body += ["", "Whether this suite separates MSG from a baseline by more than the other: (MSG minus "
                      "the baseline here) minus (the same there), per scene, with a bootstrap 95% interval "
-                     "(– where the four cells do not share their scenes).", "", markdown_table(gaps, "gap")]
+                     "(the two gaps' intervals combined where no scene varies; – where the four cells "
+                     "do not share their scenes).", "", markdown_table(gaps, "gap")]
         out.append((f"Against {o.name} ({n} demos)", "\n".join(body), []))
     return out
 

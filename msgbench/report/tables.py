@@ -17,7 +17,13 @@ from msgbench.compose.config import COMPOSER_RULES
 from msgbench.frames import EE_FRAME
 from msgbench.provenance import short
 from msgbench.results import DONE, FAILED, cell_dir, collect_table
-from msgbench.stats import bootstrap_delta_ci, bootstrap_mean_ci, newcombe_interval, wilson_interval
+from msgbench.stats import (
+    bootstrap_delta_ci,
+    bootstrap_mean_ci,
+    mover_difference,
+    newcombe_interval,
+    wilson_interval,
+)
 from msgbench.suite.plan import Plan
 from msgbench.suite.schema import Method
 from msgbench.tasks.levels import DEFAULT as DEFAULT_LEVEL
@@ -159,7 +165,7 @@ class Results:
                 per_seed.append(np.mean(rates))
         mean, lo, hi = bootstrap_mean_ci(groups)
         pooled = _pooled(groups)
-        if len(groups) == 1 or (len(pooled) and pooled.min() == pooled.max()):
+        if len(groups) == 1 or _flat(groups):
             # one task, or every episode alike (where a bootstrap collapses to a point):
             # a binomial interval, which stays honest at small n
             lo, hi = wilson_interval(int(pooled.sum()), len(pooled))
@@ -172,6 +178,12 @@ class Results:
 def _pooled(groups: list[list[np.ndarray]]) -> np.ndarray:
     """Every episode of nested groups in one array."""
     return np.concatenate([e for g in groups for e in g]) if groups else np.zeros(0)
+
+
+def _flat(groups: list[list[np.ndarray]]) -> bool:
+    """Whether every value of nested groups is the same (a bootstrap of them is a point)."""
+    pooled = _pooled(groups)
+    return bool(len(pooled)) and pooled.min() == pooled.max()
 
 
 def _columns(tasks: list[str]) -> dict[str, list[str]]:
@@ -317,8 +329,7 @@ def _delta(r: Results, a: str, b: str, tasks: list[str], demos: int,
     paired = r.paired_differences(a, b, tasks, demos, demos_b=demos_b, other=other)
     delta, lo, hi = bootstrap_mean_ci(paired) if paired else bootstrap_delta_ci(ga, gb)
     pa, pb = _pooled(ga), _pooled(gb)
-    flat = lambda x: x.min() == x.max()  # noqa: E731
-    if (flat(_pooled(paired)) if paired else (flat(pa) and flat(pb))):
+    if _flat(paired) if paired else (_flat(ga) and _flat(gb)):
         # nothing varies to resample: the bootstrap collapses to a point
         lo, hi = newcombe_interval(int(pa.sum()), len(pa), int(pb.sum()), len(pb))
     return delta, lo, hi
@@ -354,6 +365,10 @@ def gap_change(r: Results, other: Results, a: str, b: str, tasks: list[str],
     if not here or not there or None in same or [len(g) for g in here] != [len(g) for g in there]:
         return None
     nested = [[x - y for x, y in zip(gh, gt)] for gh, gt in zip(here, there)]
+    if _flat(nested):
+        # nothing varies to resample (at the ceiling, say), so the bootstrap would give a
+        # point: combine the two gaps' own intervals, each honest where it is flat too
+        return mover_difference(_delta(r, a, b, tasks, demos), _delta(other, a, b, tasks, demos))
     return bootstrap_mean_ci(nested)
 
 
@@ -434,8 +449,9 @@ def scaling_claims(r: Results) -> ScalingClaims | None:
                 rows[f"{a} vs {obj} ({task})"] = {f"{n} demos": _delta_text(r, a, obj, [task], n) for n in counts}
             lo_gap, hi_gap = (r.paired_differences(a, obj, everything, n) for n in (fewest, most))
             if lo_gap and hi_gap:
-                change = bootstrap_delta_ci(hi_gap, lo_gap)
                 first, last = _delta(r, a, obj, everything, fewest), _delta(r, a, obj, everything, most)
+                flat = _flat(lo_gap) and _flat(hi_gap)  # no spread to resample: as in gap_change
+                change = mover_difference(last, first) if flat else bootstrap_delta_ci(hi_gap, lo_gap)
                 trend = "it grew" if change[1] > 0 else "it shrank" if change[2] < 0 else "no change separated from 0"
                 lines.append(f"{a} minus {obj}, over every task: {_interval_text(first)} with {fewest} demos, "
                              f"{_interval_text(last)} with {most}; the gap changed by {_interval_text(change)} "
