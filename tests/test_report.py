@@ -237,6 +237,19 @@ def test_scaling_claims_state_both_paper_claims_with_paired_intervals(tmp_path):
     assert "## Data scaling: the paper's two claims" in md and "it shrank" in md
 
 
+def test_scaling_claims_at_the_ceiling_give_the_gap_change_an_interval(tmp_path):
+    # every episode of every cell succeeds, so no scene's difference varies: the change of
+    # MSG's gap combines the two gaps' Newcombe intervals (80 of 80 against 80 of 80 at
+    # each count) instead of collapsing to +0.00 [+0.00, +0.00]
+    from msgbench.report.tables import scaling_claims
+
+    suite, plan, suite_dir = _first_k_succeed(tmp_path, SCALING, "fig7", lambda c: 20)
+    second = scaling_claims(Results(plan, suite_dir)).lines[1]
+    half = np.hypot(*[newcombe_interval(80, 80, 80, 80)[1]] * 2)
+    assert f"the gap changed by +0.00 [{-half:+.2f}, {half:+.2f}]" in second and half > 0.05
+    assert "no change separated from 0" in second
+
+
 AGAINST = """\
 name: {name}
 tasks: [PickCube, OpenDrawer]
